@@ -1,0 +1,58 @@
+"""Scripted controllers that act on observations only (so they run on any belief).
+
+:func:`scripted_actions` steers each robot to the target in its observation (``target`` block)
+with neighbour repulsion, and the formation leader tracks its commanded velocity. Used by the
+demo, the tests and as a non-learned baseline controller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .belief import NEIGHBOUR_FEATURES
+from .config import EnvConfig
+from .tasks.base import EXTRA, ODOM, OWN, TARGET
+
+__all__ = ["scripted_actions"]
+
+_T0 = OWN + ODOM
+_E0 = _T0 + TARGET
+_N0 = _E0 + EXTRA
+
+
+def _repulsion(obs: np.ndarray, radius: float) -> np.ndarray:
+    """(N, 2) body-frame push away from believed neighbours closer than ``radius``."""
+    nb = obs[:, _N0:].reshape(obs.shape[0], -1, NEIGHBOUR_FEATURES)
+    d = np.maximum(nb[..., 3], 1e-3)
+    w = nb[..., 4] * np.clip((radius - d) / radius, 0.0, None) / d
+    return -(nb[..., :2] * w[..., None]).sum(1)
+
+
+def scripted_actions(cfg: EnvConfig, obs: dict[str, np.ndarray], gain: float = 1.0) -> dict:
+    """Normalized actions for every agent in ``obs`` (see ``swarm_v0`` action space)."""
+    if not obs:
+        return {}
+    agents = list(obs)
+    x = np.stack([obs[a] for a in agents]).astype(float)
+    r = cfg.robot
+    goal = x[:, _T0:_T0 + 2] * gain + 2.0 * _repulsion(x, 4.0 * r.radius)
+    leader = x[:, _E0] > 0.5
+    acts = np.zeros((len(agents), 2 if r.drive == "unicycle" else 3))
+    heading = np.arctan2(goal[:, 1], goal[:, 0])
+    dist = np.hypot(goal[:, 0], goal[:, 1])
+    if r.drive == "unicycle":
+        acts[:, 0] = np.clip(2.5 * dist * np.cos(heading) / r.max_speed, -1, 1)
+        acts[:, 1] = np.clip(2.0 * heading / r.max_yaw_rate, -1, 1)
+        acts[:, 0] *= np.abs(heading) < 2.0  # turn on the spot when the target is behind
+    else:
+        acts[:, :2] = np.clip(2.5 * goal / r.max_speed, -1, 1)
+        acts[:, 2] = np.clip(heading / r.max_yaw_rate, -1, 1)
+    if leader.any():
+        v, w = x[leader, _E0 + 1], x[leader, _E0 + 2]
+        acts[leader] = 0.0
+        acts[leader, 0] = v / r.max_speed
+        acts[leader, -1] = w / r.max_yaw_rate
+    if r.kind == "aerial":
+        acts = np.concatenate([acts, np.clip(x[:, _T0 + 2:_T0 + 3] / max(r.max_vz, 1e-6),
+                                             -1, 1)], 1)
+    return {a: acts[i].astype(np.float32) for i, a in enumerate(agents)}

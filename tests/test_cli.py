@@ -1,0 +1,53 @@
+"""The command line, the demo and the examples at tiny sizes."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+from PIL import Image
+
+from amber.cli import main as cli_main
+from amber.demo import main as demo_main
+
+ROOT = Path(__file__).parents[1]
+
+
+def test_bench_env_json(tmp_path):
+    out = tmp_path / "bench.json"
+    assert cli_main(["bench", "env", "--robots", "2,16", "--seconds", "0.05", "--repeats", "2",
+                     "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    systems = {(r["system"], r["robots"]) for r in res["results"]}
+    assert {("amber", 2), ("amber", 16), ("mpe2", 3), ("mpe2", 10)} <= systems
+    assert all(r["agent_steps_per_s"] > 0 and r["batch"] == 1 for r in res["results"])
+    assert res["ratio_amber16_over_mpe2_10"] > 0
+
+
+def test_demo_writes_gif_png_and_summary(tmp_path):
+    summary = demo_main(steps=12, out_dir=tmp_path, gif_every=3)
+    gif = Image.open(tmp_path / "demo.gif")
+    assert gif.n_frames >= 2
+    assert (tmp_path / "final.png").exists()
+    assert 0.0 < summary["uwb"]["valid_fraction"] <= 1.0
+    assert summary["camera"]["frames"] > 0
+    assert summary["task"]["steps"] == 12
+
+
+def test_cli_reports_bad_input():
+    assert cli_main(["demo", "--robots", "99", "--steps", "2"]) == 2
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_example_has_main_and_runs_tiny(tmp_path):
+    names = sorted(p.stem for p in (ROOT / "examples").glob("*.py"))
+    assert {"quickstart", "scripted_formation"} <= set(names)
+    _load("quickstart").main(robots=3, steps=5)
+    _load("scripted_formation").main(robots=3, steps=5, out=str(tmp_path / "f.gif"))
+    for n in names:
+        assert hasattr(_load(n), "main"), n
