@@ -96,10 +96,12 @@ class BearingMeasurements:
 
 @dataclass(frozen=True)
 class OdometryMeasurements:
-    """Body-frame velocity (N, 3) in m/s and yaw rate (N,) in rad/s, both noisy."""
+    """Body-frame velocity (N, 3) in m/s and yaw rate (N,) in rad/s, both noisy; ``valid`` (N,)
+    bool says which robots report odometry (recordings without odometry have none; 0 there)."""
 
     velocity: np.ndarray
     yaw_rate: np.ndarray
+    valid: np.ndarray
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,10 @@ class OdometrySensor:
         c = self.cfg
         v = world_to_body(velocity, yaw)
         if not c.enabled:
-            return OdometryMeasurements(np.zeros_like(v), np.zeros_like(yaw_rate))
+            return OdometryMeasurements(np.zeros_like(v), np.zeros_like(yaw_rate),
+                                        np.zeros(self.n, bool))
         v_std = c.vel_std + c.vel_frac * np.abs(v)
         w_std = c.yaw_rate_std + c.yaw_rate_frac * np.abs(yaw_rate)
         noisy_v = v + v_std * rng.standard_normal(v.shape)
         noisy_w = yaw_rate + w_std * rng.standard_normal(yaw_rate.shape)
-        return OdometryMeasurements(noisy_v, noisy_w)
+        return OdometryMeasurements(noisy_v, noisy_w, np.ones(self.n, bool))
