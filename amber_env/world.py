@@ -59,6 +59,7 @@ class World:
         self.space: pymunk.Space | None = None
         self.bodies: list[pymunk.Body] = []
         self._n_batch = 0  # bodies pymunk.batch iterates (robots first, then static)
+        self._yaw = np.zeros(cfg.num_robots)
         self.z = np.zeros(cfg.num_robots)
         self.vz = np.zeros(cfg.num_robots)
         self.cmd = np.zeros((cfg.num_robots, 3))  # body-frame vx, vy, w in force after limits
@@ -167,6 +168,7 @@ class World:
         # pymunk iterates dynamic bodies in insertion order, then the static ones.
         assert ids[: len(self.bodies)] == [b.id for b in self.bodies], "pymunk body order"
         self._n_batch = len(ids)
+        self._yaw = np.asarray(yaw, float).copy()
 
     # ---- dynamics -----------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> WorldState:
@@ -180,8 +182,7 @@ class World:
         self.cmd[:, :2] += dv * scale
         self.cmd[:, 2] = target[:, 2]
         # Unicycle arcs: hold the velocity along the mid-period heading (second-order accurate).
-        yaw_mid = self._read()[:, 2] + (0.5 * dt * self.cmd[:, 2] if r.drive == "unicycle"
-                                        else 0.0)
+        yaw_mid = self._yaw + (0.5 * dt * self.cmd[:, 2] if r.drive == "unicycle" else 0.0)
         c, s_ = np.cos(yaw_mid), np.sin(yaw_mid)
         vx, vy = self.cmd[:, 0], self.cmd[:, 1]
         self._write(np.column_stack([c * vx - s_ * vy, s_ * vx + c * vy, self.cmd[:, 2]]))
@@ -239,6 +240,7 @@ class World:
 
     def state(self) -> WorldState:
         flat = self._read()
+        self._yaw = flat[:, 2].copy()  # heading at the start of the next step
         pos = np.column_stack([flat[:, 0], flat[:, 1], self.z])
         vel = np.column_stack([flat[:, 3], flat[:, 4], self.vz])
         return WorldState(pos, wrap_angle(flat[:, 2]), vel, flat[:, 5].copy(), self.contacts(pos))

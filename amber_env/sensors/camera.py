@@ -90,29 +90,40 @@ class CameraSensor:
         vis, unit, az, el = self.visibility(pos, yaw, boxes)
         measured = self.schedule.due(t) & c.enabled
         det = vis & (rng.random((n, n)) >= c.miss_prob) & measured[:, None]
-        noise = self.sigma * rng.standard_normal((2, n, n))
-        noisy = angles_to_unit(np.clip(az + noise[0], -self.half_h, self.half_h),
-                               np.clip(el + noise[1], -self.half_v, self.half_v))
+        ii, jj = np.nonzero(det)
+        noise = self.sigma * rng.standard_normal((2, ii.size))
+        true_vec = angles_to_unit(np.clip(az[ii, jj] + noise[0], -self.half_h, self.half_h),
+                                  np.clip(el[ii, jj] + noise[1], -self.half_v, self.half_v))
         n_clut = rng.poisson(c.clutter_rate, n) * measured
-        cmax = int(n_clut.max()) if n else 0
-        caz = rng.uniform(-self.half_h, self.half_h, (n, cmax))
-        cel = np.clip(rng.normal(0.0, math.radians(c.clutter_elevation_deg), (n, cmax)),
+        ci = np.repeat(np.arange(n), n_clut)
+        caz = rng.uniform(-self.half_h, self.half_h, ci.size)
+        cel = np.clip(rng.normal(0.0, math.radians(c.clutter_elevation_deg), ci.size),
                       -self.half_v, self.half_v)
-        # Candidates per observer: N true slots, cmax clutter slots, K padding slots.
-        k = self.k
-        vec = np.concatenate([noisy, angles_to_unit(caz, cel), np.zeros((n, k, 3))], 1)
-        true = np.concatenate([unit, np.zeros((n, cmax + k, 3))], 1)
-        ok = np.concatenate([det, np.arange(cmax)[None] < n_clut[:, None],
-                             np.zeros((n, k), bool)], 1)
-        ident = np.concatenate([np.broadcast_to(np.arange(n), (n, n)), np.full((n, cmax), -1),
-                                np.full((n, k), -2)], 1)
-        # Shuffle: valid candidates first in random order, then padding; keep the first K.
-        key = np.where(ok, rng.random(ok.shape), 2.0)
-        order = np.argsort(key, axis=1, kind="stable")[:, :k]
-        flat = (order + np.arange(n)[:, None] * ok.shape[1]).ravel()
-        valid = ok.reshape(-1)[flat].reshape(n, k)
-        robot = np.where(valid, ident.reshape(-1)[flat].reshape(n, k), -2)
-        vectors = vec.reshape(-1, 3)[flat].reshape(n, k, 3) * valid[..., None]
-        truth_vec = true.reshape(-1, 3)[flat].reshape(n, k, 3) * (robot >= 0)[..., None]
-        meas = BearingMeasurements(vectors, valid, measured)
-        return meas, {"robot": robot, "true": truth_vec, "visible": vis}
+        observer = np.concatenate([ii, ci])
+        vectors = np.concatenate([true_vec, angles_to_unit(caz, cel)])
+        ident = np.concatenate([jj, np.full(ci.size, -1)])
+        truth = np.concatenate([unit[ii, jj], np.zeros((ci.size, 3))])
+        return self._pack(rng, observer, vectors, ident, truth, measured, vis)
+
+    def _pack(self, rng: np.random.Generator, observer: np.ndarray, vectors: np.ndarray,
+              ident: np.ndarray, truth: np.ndarray, measured: np.ndarray,
+              vis: np.ndarray) -> tuple[BearingMeasurements, dict[str, np.ndarray]]:
+        """Shuffle each observer's detections into random slots; keep at most K (padding after).
+
+        Shapes: observer, ident (D,), vectors, truth (D, 3) for D detections of all observers.
+        """
+        n, k = self.n, self.k
+        order = np.lexsort((rng.random(observer.size), observer))  # by observer, random inside
+        obs_sorted = observer[order]
+        counts = np.bincount(obs_sorted, minlength=n)
+        rank = np.arange(obs_sorted.size) - (np.cumsum(counts) - counts)[obs_sorted]
+        keep = rank < k
+        o, r, src = obs_sorted[keep], rank[keep], order[keep]
+        out_vec = np.zeros((n, k, 3))
+        out_true = np.zeros((n, k, 3))
+        valid = np.zeros((n, k), bool)
+        robot = np.full((n, k), -2, np.int64)
+        out_vec[o, r], out_true[o, r], valid[o, r], robot[o, r] = vectors[src], truth[src], True, \
+            ident[src]
+        meas = BearingMeasurements(out_vec, valid, measured)
+        return meas, {"robot": robot, "true": out_true, "visible": vis}
