@@ -4,10 +4,11 @@ import pickle
 
 import numpy as np
 import pytest
-from conftest import frame_arrays, random_actions
 from pettingzoo.test import api_test, parallel_api_test
 
 from amber_env import swarm_v0
+
+from conftest import frame_arrays, random_actions
 
 CONFIGS = [
     dict(num_robots=1, tags_per_robot=1, num_anchors=4, task="navigation"),

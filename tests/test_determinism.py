@@ -1,9 +1,10 @@
 """Multi-step determinism: same seed -> identical measurements and truth for 200 steps."""
 
 import numpy as np
-from conftest import frame_arrays
 
 from amber_env import swarm_v0
+
+from conftest import frame_arrays
 
 
 def _rollout(seed, steps=200, scenario="cluttered_lab", **kw):

@@ -1,0 +1,8 @@
+"""Trackers: one protocol (``reset``, ``update(frame) -> Estimate``) and its implementations."""
+
+from .base import UNKNOWN_VAR, Estimate, Tracker, sanitize
+from .ekf import EKFOptions, EKFTracker, multilaterate
+from .oracle import OracleTracker
+
+__all__ = ["Estimate", "Tracker", "UNKNOWN_VAR", "sanitize", "OracleTracker", "EKFTracker",
+           "EKFOptions", "multilaterate"]

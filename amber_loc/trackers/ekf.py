@@ -1,0 +1,247 @@
+"""Classic anchor-based filter: multilateration to initialize, then one EKF per robot.
+
+State per robot: ``s = (x, y, z, yaw)`` in the map frame, covariance ``P``.
+
+Prediction with odometry (body velocity ``v``, yaw rate ``w``, over ``dt``)::
+
+    x += dt (cos(yaw) v_x - sin(yaw) v_y),  y += dt (sin(yaw) v_x + cos(yaw) v_y),
+    z += dt v_z,  yaw += dt w,   P = F P F^T + Q
+
+With no odometry the model is a random walk with ``q_walk`` (m/s, rad/s) spectral density.
+
+Update with every valid tag-anchor range ``r = ||p + R(yaw) a - q|| + n``, ``n ~ N(0, sigma^2)``
+(jointly, one Kalman update per robot per frame). Ranges whose normalized innovation exceeds a
+chi-square gate (``gate``, default 99.9 % of chi2(1)) are rejected (NLOS, outliers), as is a
+frame whose joint NIS is implausible. A robot that loses all anchors for ``reinit_after``
+seconds re-initializes by multilateration.
+
+Multilateration: each tag position by linear least squares from its anchor ranges (z fixed at
+``ground_z`` when the anchors are coplanar, where z is unobservable), made robust by trying
+subsets and keeping the solution with most inliers (within ``inlier_m``), then the pose from the
+tag positions (2-D Kabsch for yaw when the robot has two or more tags, else yaw unknown). A robot
+whose ranges are all gated out (or absent) for ``reinit_after`` seconds is re-initialized: the
+filter cannot lock onto a wrong fix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from amber_env.measurements import GroundTruth, MeasurementFrame
+
+from .base import UNKNOWN_VAR, Estimate, map_view
+
+__all__ = ["EKFTracker", "EKFOptions", "multilaterate", "robust_multilaterate"]
+
+
+@dataclass(frozen=True)
+class EKFOptions:
+    range_sigma: float = 0.1
+    bias: float = 0.0
+    gate: float = 10.83  # chi2(1) at 99.9 %
+    q_odom_vel: float = 0.05
+    q_odom_yaw: float = 0.05
+    q_walk: float = 1.0
+    q_walk_yaw: float = 0.5
+    ground_z: float = 0.0
+    reinit_after: float = 2.0
+    inlier_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("range_sigma", "gate", "q_odom_vel", "q_odom_yaw", "q_walk", "q_walk_yaw",
+                     "reinit_after", "inlier_m"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"EKFOptions.{name}={value!r} must be a positive number")
+
+
+def multilaterate(anchors: np.ndarray, ranges: np.ndarray,
+                  fixed_z: float | None = None) -> np.ndarray | None:
+    """Point from ranges to >= 4 (3-D) or >= 3 (``fixed_z``) anchors by linear least squares.
+
+    Shapes: anchors (K, 3), ranges (K,) -> (3,) or None when under-determined.
+    """
+    dims = 2 if fixed_z is not None else 3
+    if len(ranges) < dims + 1:
+        return None
+    a = anchors.copy()
+    r2 = ranges ** 2
+    if fixed_z is not None:
+        r2 = r2 - (a[:, 2] - fixed_z) ** 2
+    a0, r0 = a[0, :dims], r2[0]
+    lhs = 2.0 * (a[1:, :dims] - a0)
+    rhs = r0 - r2[1:] + (a[1:, :dims] ** 2).sum(1) - (a0 ** 2).sum()
+    sol, *_ = np.linalg.lstsq(lhs, rhs, rcond=None)
+    if np.linalg.matrix_rank(lhs) < dims or not np.isfinite(sol).all():
+        return None
+    return np.append(sol, fixed_z) if fixed_z is not None else sol
+
+
+def robust_multilaterate(anchors: np.ndarray, ranges: np.ndarray, fixed_z: float | None,
+                         inlier_m: float, rng: np.random.Generator) -> np.ndarray | None:
+    """:func:`multilaterate` on random minimal-plus-one subsets; the fit with most inliers,
+    refitted on them."""
+    need = (3 if fixed_z is not None else 4)
+    if len(ranges) <= need:
+        return multilaterate(anchors, ranges, fixed_z)
+    best, best_in = None, np.zeros(len(ranges), bool)
+    for _ in range(24):
+        pick = rng.choice(len(ranges), need, replace=False)
+        p = multilaterate(anchors[pick], ranges[pick], fixed_z)
+        if p is None:
+            continue
+        inl = np.abs(np.linalg.norm(anchors - p, axis=1) - ranges) < inlier_m
+        if inl.sum() > best_in.sum():
+            best, best_in = p, inl
+    if best is None or best_in.sum() < need:
+        return None
+    return multilaterate(anchors[best_in], ranges[best_in], fixed_z)
+
+
+class EKFTracker:
+    """Map-frame EKF per robot on tag-anchor ranges (needs anchors)."""
+
+    name = "ekf"
+
+    def __init__(self, options: EKFOptions | None = None) -> None:
+        self.opt = options or EKFOptions()
+        self.reset()
+
+    def reset(self) -> None:
+        self.s: np.ndarray | None = None
+        self.P: np.ndarray | None = None
+        self.alive: np.ndarray | None = None
+        self.last_fix: np.ndarray | None = None
+        self.t_prev: float | None = None
+        self._rng = np.random.default_rng(0)  # subset choice in robust multilateration
+
+    # ---- one frame -------------------------------------------------------------------------
+    def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
+        lay = frame.layout
+        if lay.num_anchors == 0:
+            raise ValueError("EKFTracker needs anchors (map-frame multilateration); this "
+                             "layout has none: use the PGO tracker for relative localization")
+        n = lay.num_robots
+        if self.s is None:
+            self.s, self.P = np.zeros((n, 4)), np.tile(UNKNOWN_VAR * np.eye(4), (n, 1, 1))
+            self.alive, self.last_fix = np.zeros(n, bool), np.full(n, -np.inf)
+        dt = 0.0 if self.t_prev is None else max(frame.time - self.t_prev, 0.0)
+        self.t_prev = frame.time
+        self._predict(frame, dt)
+        rejected = 0
+        for i in range(n):
+            rows = self._ranges_of(frame, i)
+            accepted = False
+            if not self.alive[i]:
+                self._init(frame, i, rows)
+                accepted = bool(self.alive[i])
+            elif rows[0].size:
+                bad = self._correct(i, *rows)
+                rejected += bad
+                accepted = bad < rows[0].size
+            if rows[0].size and accepted:
+                self.last_fix[i] = frame.time
+            if self.alive[i] and frame.time - self.last_fix[i] > self.opt.reinit_after:
+                self.alive[i] = False
+        assert self.P is not None
+        cov = np.where(self.alive[:, None, None], self.P, UNKNOWN_VAR * np.eye(4))
+        return map_view(frame.time, self.s.copy(), cov, self.alive.copy(),
+                        rejected_ranges=rejected)
+
+    def _ranges_of(self, frame: MeasurementFrame, robot: int):
+        lay, r = frame.layout, frame.ranges
+        owner, slot = lay.sensor_owner, lay.sensor_slot
+        ok = r.valid & np.isfinite(r.value) & (r.rx < lay.num_anchors) & (r.tx < lay.num_sensors)
+        ok &= owner[np.minimum(r.tx, lay.num_sensors - 1)] == robot
+        tags = slot[r.tx[ok]]
+        return (lay.tag_offsets[tags], lay.anchor_positions[r.rx[ok]],
+                r.value[ok] - self.opt.bias, tags)
+
+    def _predict(self, frame: MeasurementFrame, dt: float) -> None:
+        assert self.s is not None and self.P is not None
+        if dt <= 0:
+            return
+        o, opt = frame.odometry, self.opt
+        s, P = self.s, self.P
+        c, si = np.cos(s[:, 3]), np.sin(s[:, 3])
+        v = np.where(o.valid[:, None], o.velocity, 0.0)
+        w = np.where(o.valid, o.yaw_rate, 0.0)
+        s[:, 0] += dt * (c * v[:, 0] - si * v[:, 1])
+        s[:, 1] += dt * (si * v[:, 0] + c * v[:, 1])
+        s[:, 2] += dt * v[:, 2]
+        s[:, 3] = (s[:, 3] + dt * w + np.pi) % (2 * np.pi) - np.pi
+        F = np.tile(np.eye(4), (s.shape[0], 1, 1))
+        F[:, 0, 3] = dt * (-si * v[:, 0] - c * v[:, 1])
+        F[:, 1, 3] = dt * (c * v[:, 0] - si * v[:, 1])
+        qv = np.where(o.valid, opt.q_odom_vel, opt.q_walk) ** 2 * dt
+        qw = np.where(o.valid, opt.q_odom_yaw, opt.q_walk_yaw) ** 2 * dt
+        Q = np.zeros_like(F)
+        Q[:, 0, 0] = Q[:, 1, 1] = Q[:, 2, 2] = qv
+        Q[:, 3, 3] = qw
+        self.P = F @ P @ np.swapaxes(F, 1, 2) + Q
+
+    def _init(self, frame: MeasurementFrame, i: int, rows) -> None:
+        offsets, anchors, ranges, tags = rows
+        lay = frame.layout
+        coplanar = np.ptp(lay.anchor_positions[:, 2]) < 0.2
+        pts, used = [], []
+        for k in np.unique(tags):
+            sel = tags == k
+            z = self.opt.ground_z + lay.tag_offsets[k, 2] if coplanar else None
+            p = robust_multilaterate(anchors[sel], ranges[sel], z, self.opt.inlier_m, self._rng)
+            if p is not None:
+                pts.append(p)
+                used.append(k)
+        if not pts:
+            return
+        pose, var = _pose_from_tags(np.array(pts), lay.tag_offsets[used])
+        assert self.s is not None and self.P is not None and self.alive is not None
+        self.s[i], self.P[i] = pose, np.diag(var)
+        if coplanar:
+            self.P[i, 2, 2] = 1.0
+        self.alive[i] = True
+
+    def _correct(self, i: int, offsets, anchors, ranges, tags) -> int:
+        assert self.s is not None and self.P is not None
+        s, P, sig2 = self.s[i], self.P[i], self.opt.range_sigma ** 2
+        c, si = np.cos(s[3]), np.sin(s[3])
+        world = s[:3] + np.column_stack([c * offsets[:, 0] - si * offsets[:, 1],
+                                         si * offsets[:, 0] + c * offsets[:, 1], offsets[:, 2]])
+        d = world - anchors
+        pred = np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+        u = d / pred[:, None]
+        dyaw = np.column_stack([-si * offsets[:, 0] - c * offsets[:, 1],
+                                c * offsets[:, 0] - si * offsets[:, 1]])
+        H = np.column_stack([u, (u[:, :2] * dyaw).sum(1)])
+        innov = ranges - pred
+        S_diag = np.einsum("ij,jk,ik->i", H, P, H) + sig2
+        keep = innov ** 2 / S_diag < self.opt.gate
+        if not keep.any():
+            return int(innov.size)
+        H, innov = H[keep], innov[keep]
+        S = H @ P @ H.T + sig2 * np.eye(innov.size)
+        K = np.linalg.solve(S, H @ P).T
+        s_new = s + K @ innov
+        s_new[3] = (s_new[3] + np.pi) % (2 * np.pi) - np.pi
+        IKH = np.eye(4) - K @ H
+        self.s[i] = s_new
+        self.P[i] = IKH @ P @ IKH.T + sig2 * K @ K.T  # Joseph form
+        return int((~keep).sum())
+
+
+def _pose_from_tags(world_tags: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pose and diagonal variance from tag world positions (K, 3) and body offsets (K, 3)."""
+    if len(world_tags) >= 2 and np.ptp(offsets[:, :2], axis=0).max() > 1e-3:
+        cw, cb = world_tags[:, :2].mean(0), offsets[:, :2].mean(0)
+        a, b = offsets[:, :2] - cb, world_tags[:, :2] - cw
+        yaw = float(np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(),
+                               (a * b).sum()))
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.array([[c, -s], [s, c]])
+        xy = cw - rot @ cb
+        z = float((world_tags[:, 2] - offsets[:, 2]).mean())
+        return np.array([xy[0], xy[1], z, yaw]), np.array([0.25, 0.25, 0.25, 0.5])
+    p = world_tags[0] - offsets[0]
+    return np.array([p[0], p[1], p[2], 0.0]), np.array([0.25, 0.25, 0.25, np.pi ** 2])
