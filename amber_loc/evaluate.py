@@ -87,7 +87,7 @@ def frame_errors(estimates: Seq[Estimate], seq: Sequence, start: int = 0) -> Fra
         t = start + k
         frame, truth = seq.frame(t), seq.truth(t)
         world = np.column_stack([truth.position, truth.yaw])
-        s = c = v_ok = 0
+        s, c, v_ok = 0.0, 0, 0
         for v in range(est.num_views):
             ref = int(est.refs[v])
             prob = build_problem(frame, ref=ref, association=truth.bearing_robot)

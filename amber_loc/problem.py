@@ -221,8 +221,9 @@ def build_problem(frame: MeasurementFrame, ref: int = REF_MAP,
         tw = _check_poses(truth, n, "truth")
         truth_r = to_reference(tw[base], None if ref == REF_MAP else tw[ref])
     observable, gauge = _observability(offsets, fixed_points, rng_part, brg, base.size, ref)
-    return Problem(ref, float(frame.time), base, offsets, fixed_points, np.asarray(fixed_ids),
-                   *rng_part, *brg, prior_r, cov_r, observable, gauge, truth_r)
+    return Problem(ref, float(frame.time), base, offsets, fixed_points,  # type: ignore[call-arg]
+                   np.asarray(fixed_ids), *rng_part, *brg, prior_r, cov_r, observable, gauge,
+                   truth_r)
 
 
 def build_all_references(frame: MeasurementFrame, **kw) -> list[Problem]:

@@ -135,8 +135,10 @@ class Sequence:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, __name__=np.array(self.name),
-                                    __meta__=np.array(json.dumps(self.meta)), **self.arrays)
+                payload: dict[str, Any] = {"__name__": np.array(self.name),
+                                           "__meta__": np.array(json.dumps(self.meta)),
+                                           **self.arrays}
+                np.savez_compressed(fh, **payload)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

@@ -110,10 +110,10 @@ class EKFTracker:
         self.reset()
 
     def reset(self) -> None:
-        self.s: np.ndarray | None = None
-        self.P: np.ndarray | None = None
-        self.alive: np.ndarray | None = None
-        self.last_fix: np.ndarray | None = None
+        self.s = np.zeros((0, 4))
+        self.P = np.zeros((0, 4, 4))
+        self.alive = np.zeros(0, bool)
+        self.last_fix = np.zeros(0)
         self.t_prev: float | None = None
         self._rng = np.random.default_rng(0)  # subset choice in robust multilateration
 
@@ -124,7 +124,7 @@ class EKFTracker:
             raise ValueError("EKFTracker needs anchors (map-frame multilateration); this "
                              "layout has none: use the PGO tracker for relative localization")
         n = lay.num_robots
-        if self.s is None:
+        if self.s.shape[0] != n:
             self.s, self.P = np.zeros((n, 4)), np.tile(UNKNOWN_VAR * np.eye(4), (n, 1, 1))
             self.alive, self.last_fix = np.zeros(n, bool), np.full(n, -np.inf)
         dt = 0.0 if self.t_prev is None else max(frame.time - self.t_prev, 0.0)
@@ -145,7 +145,6 @@ class EKFTracker:
                 self.last_fix[i] = frame.time
             if self.alive[i] and frame.time - self.last_fix[i] > self.opt.reinit_after:
                 self.alive[i] = False
-        assert self.P is not None
         cov = np.where(self.alive[:, None, None], self.P, UNKNOWN_VAR * np.eye(4))
         return map_view(frame.time, self.s.copy(), cov, self.alive.copy(),
                         rejected_ranges=rejected)
@@ -160,7 +159,6 @@ class EKFTracker:
                 r.value[ok] - self.opt.bias, tags)
 
     def _predict(self, frame: MeasurementFrame, dt: float) -> None:
-        assert self.s is not None and self.P is not None
         if dt <= 0:
             return
         o, opt = frame.odometry, self.opt
@@ -197,14 +195,12 @@ class EKFTracker:
         if not pts:
             return
         pose, var = _pose_from_tags(np.array(pts), lay.tag_offsets[used])
-        assert self.s is not None and self.P is not None and self.alive is not None
         self.s[i], self.P[i] = pose, np.diag(var)
         if coplanar:
             self.P[i, 2, 2] = 1.0
         self.alive[i] = True
 
     def _correct(self, i: int, offsets, anchors, ranges, tags) -> int:
-        assert self.s is not None and self.P is not None
         s, P, sig2 = self.s[i], self.P[i], self.opt.range_sigma ** 2
         c, si = np.cos(s[3]), np.sin(s[3])
         world = s[:3] + np.column_stack([c * offsets[:, 0] - si * offsets[:, 1],
