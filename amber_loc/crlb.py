@@ -91,8 +91,8 @@ def frame_crlb(p: Problem, range_var: float, bearing_var: float) -> np.ndarray:
 def sequence_crlb(seq: Sequence, every: int = 5, refs: Seq[int] | None = None) -> float | None:
     """sqrt(mean per-frame bound) over every ``every``-th frame and the given references
     (default: the map with anchors, else every robot). None without a simulator noise model
-    in ``seq.meta['env']`` (real recordings)."""
-    env = seq.meta.get("env")
+    in ``seq.meta["env_config"]`` (real recordings)."""
+    env = seq.meta.get("env_config")
     if not isinstance(env, dict) or "uwb" not in env:
         return None
     uwb, cam = env["uwb"], env.get("camera", {})

@@ -28,7 +28,8 @@ Observability (``observable``, (B, 4) over x, y, z, yaw) is decided from the sen
 * z: the fixed points span at least ``Z_SPAN`` metres in height (coplanar anchors or reference
   tags leave z mirrored), or the robot's own tags do and it ranges to at least 3 fixed points;
 * x, y: always, except that without anchors a reference whose fixed points are collinear and
-  which neither sees nor is seen by anyone leaves a rotation about itself free
+  which sees no one leaves a rotation about itself free: turning every other robot about the
+  reference, yaw included, changes no range and no bearing taken by another robot
   (``rotation_gauge = True``: metrics align that rotation first).
 """
 
@@ -295,7 +296,7 @@ def _bearing_edges(frame, ref, slot_of_robot, association):
 
 def _observability(offsets, fixed_points, rng_part, brg, n_base, ref):
     i, j = rng_part[0], rng_part[1]
-    bo, bt = brg[0], brg[1]
+    bo = brg[0]
     planar = offsets[:, :2]
     multi_tag = len(planar) >= 2 and np.ptp(planar, axis=0).max() > 1e-3
     observer = np.zeros(n_base, bool)
@@ -307,8 +308,8 @@ def _observability(offsets, fixed_points, rng_part, brg, n_base, ref):
     z = np.full(n_base, fixed_span >= Z_SPAN) | ((tag_span >= Z_SPAN) & (n_fixed >= 3))
     fixed_planar = fixed_points[:, :2] if len(fixed_points) else np.zeros((0, 2))
     collinear = len(fixed_planar) < 2 or _collinear(fixed_planar)
-    ref_bearing = bool((bo < 0).any() or (bt < 0).any())
-    gauge = ref != REF_MAP and collinear and not ref_bearing
+    ref_observes = bool((bo < 0).any())  # only the reference's own camera fixes the rotation
+    gauge = ref != REF_MAP and collinear and not ref_observes
     obs = np.column_stack([np.ones(n_base, bool), np.ones(n_base, bool), z, yaw & ~gauge])
     return obs, bool(gauge)
 

@@ -6,3 +6,7 @@ from .oracle import OracleTracker
 
 __all__ = ["Estimate", "Tracker", "UNKNOWN_VAR", "sanitize", "OracleTracker", "EKFTracker",
            "EKFOptions", "multilaterate"]
+
+from .pgo import PGOOptions, PGOTracker, associate_nearest, batch_factors  # noqa: E402
+
+__all__ += ["PGOTracker", "PGOOptions", "associate_nearest", "batch_factors"]

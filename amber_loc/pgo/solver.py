@@ -1,0 +1,507 @@
+r"""Batched Levenberg-Marquardt / Gauss-Newton over the free poses of B pose graphs.
+
+Problem ``b`` has poses :math:`x_b \in \mathbb{R}^{M \times 4}` and cost
+:math:`F_b(x) = \tfrac12 \sum_{\text{factors}} \sum_k w_k\,\rho(\|r_k(x)\|^2)`
+(:mod:`amber_loc.pgo.factors`, :mod:`amber_loc.pgo.losses`). Each iteration:
+
+1. Linearize every factor: whitened rows scaled by the IRLS weight :math:`\sqrt{w_k\rho'_k}`
+   are scattered into one dense Jacobian :math:`\tilde J` (B, R, 4M+2) whose columns are the 4M
+   pose variables, one *trash* column (receives the Jacobians of fixed poses and of the world
+   frame, then dropped) and the residual :math:`\tilde r`. One batched product
+   :math:`[\tilde J\ \tilde r]^T[\tilde J\ \tilde r]` gives :math:`H = \tilde J^T\tilde J`,
+   :math:`g = \tilde J^T \tilde r` and :math:`\tilde r^T \tilde r`. Fixed poses have zero rows and
+   columns in :math:`H`; an identity block is added there, so their step is 0.
+2. Damped system (Marquardt scaling with a floor): :math:`(H + \lambda\,\mathrm{diag}(\max(
+   \mathrm{diag}\,H, d_{\min})))\,\delta = -g`, solved by batched Cholesky. If a factorization
+   fails (not positive definite in floating point) :math:`\lambda` of that problem is raised
+   x10 (up to 5 times; Gauss-Newton borrows ``init_lambda`` for that step); if it still fails the
+   step is 0 and is rejected.
+3. Trial :math:`x' = x + \delta` (yaw is a plain coordinate: every residual is
+   :math:`2\pi`-periodic in yaw and the prior wraps its difference, so iterates need no wrapping;
+   the returned free yaws are wrapped to :math:`[-\pi, \pi)`). The trial is linearized at once
+   (its cost comes with it) and kept for the next iteration if accepted.
+4. Accept iff :math:`F(x') < F(x)` (Gauss-Newton: always, when finite). Gain ratio
+   :math:`\varrho = (F(x) - F(x'))/(\tfrac12\delta^T(\lambda D\delta - g))`. Nielsen's rule:
+   accepted :math:`\lambda \leftarrow \lambda\max(\tfrac13, 1 - (2\varrho - 1)^3),\ \nu = 2`;
+   rejected :math:`\lambda \leftarrow \lambda\nu,\ \nu \leftarrow 2\nu`; clamped to
+   ``[min_lambda, max_lambda]``.
+5. Problem ``b`` converges when an accepted step lowers the cost by at most ``tol`` relative,
+   or :math:`\|\delta\|_\infty \le` ``step_tol`` :math:`(\|x\|_\infty +` ``step_tol``:math:`)`, or
+   :math:`\|g\|_\infty \le` ``grad_tol``, or it has no free pose; tolerances are floored at a
+   few machine epsilons of the dtype. A problem whose :math:`\lambda` reaches ``max_lambda``
+   stops, unconverged. Converged and stopped problems are frozen; the loop ends when none is
+   active or after ``max_iterations``.
+
+Covariance: the marginal covariance of each free pose is the 4x4 diagonal block of
+:math:`H^{-1}` (the full inverse of the undamped Gauss-Newton Hessian at the returned poses,
+restricted to free poses; not the inverse of the diagonal block, which would ignore the
+coupling). Fixed poses get zeros; problems whose :math:`H` is singular get NaN blocks.
+
+Gradients: with ``differentiable=True`` the iterations run under autograd and stay in the graph
+(unrolled), so a loss on the result differentiates w.r.t. the factors' measurements, means,
+sigmas, sqrt-informations and offsets and the initial poses. Accept/reject decisions and
+:math:`\lambda` are treated as constants. Otherwise the solve runs under ``torch.no_grad`` and
+reuses its Jacobian buffer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ._checks import check_finite, check_float, check_shape, check_tensor
+from .factors import Factor
+from .geometry import wrap_angle
+
+__all__ = ["LMOptions", "PGOResult", "solve_pgo", "total_cost"]
+
+Method = Literal["lm", "gauss_newton"]
+
+
+@dataclass(frozen=True)
+class LMOptions:
+    """Solver options (validated; every bad value raises ``ValueError``).
+
+    ``method``: ``"lm"`` (Levenberg-Marquardt) or ``"gauss_newton"`` (lambda = 0, every finite
+    step accepted). ``covariance``: compute the marginal covariances (one extra Cholesky and
+    inverse).
+    """
+
+    max_iterations: int = 10
+    tol: float = 1e-8
+    step_tol: float = 1e-10
+    grad_tol: float = 1e-10
+    init_lambda: float = 1e-3
+    min_lambda: float = 1e-12
+    max_lambda: float = 1e12
+    min_diagonal: float = 1e-6
+    method: Method = "lm"
+    covariance: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.max_iterations, int) or isinstance(self.max_iterations, bool) \
+                or self.max_iterations < 0:
+            raise ValueError(f"max_iterations must be an int >= 0; got {self.max_iterations!r}")
+        for name in ("tol", "step_tol", "grad_tol"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
+                raise ValueError(f"{name} must be a finite float >= 0; got {v!r}")
+        for name in ("init_lambda", "min_lambda", "max_lambda", "min_diagonal"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not 0 < v < float("inf"):
+                raise ValueError(f"{name} must be a finite float > 0; got {v!r}")
+        if not self.min_lambda <= self.init_lambda <= self.max_lambda:
+            raise ValueError(f"need min_lambda <= init_lambda <= max_lambda; got "
+                             f"{self.min_lambda}, {self.init_lambda}, {self.max_lambda}")
+        if self.method not in ("lm", "gauss_newton"):
+            raise ValueError(f"method is {self.method!r}; expected 'lm' or 'gauss_newton'")
+        if not isinstance(self.covariance, bool):
+            raise ValueError(f"covariance must be a bool; got {self.covariance!r}")
+
+
+@dataclass(frozen=True)
+class PGOResult:
+    """Solution of a batch of pose graphs.
+
+    Shapes: ``x`` (B, M, 4) with free yaws wrapped to [-pi, pi); ``cost`` (B,) final cost;
+    ``iterations`` (B,) int64 iterations each problem ran; ``converged`` (B,) bool;
+    ``covariance`` (B, M, 4, 4) marginal covariances (zeros for fixed poses, NaN where H is
+    singular, zeros everywhere when not requested); ``cost_history`` (T + 1, B), cost before the
+    first and after every iteration run (T <= max_iterations).
+    """
+
+    x: Tensor
+    cost: Tensor
+    iterations: Tensor
+    converged: Tensor
+    covariance: Tensor
+    cost_history: Tensor
+
+    def __repr__(self) -> str:
+        b = int(self.x.shape[0])
+        conv = int(self.converged.sum())
+        mean_cost = float(self.cost.mean()) if b else float("nan")
+        return (f"PGOResult(batch={b}, poses={int(self.x.shape[1])}, converged={conv}/{b}, "
+                f"mean_cost={mean_cost:.6g}, max_iterations={int(self.cost_history.shape[0]) - 1})")
+
+
+def total_cost(x: Tensor, factors: Sequence[Factor]) -> Tensor:
+    """:math:`F(x)` per problem, (B,), for poses ``x`` (B, M, 4)."""
+    cost = x.new_zeros(x.shape[0])
+    for f in factors:
+        cost = cost + f.cost(x)
+    return cost
+
+
+# ----------------------------------------------------------------------------------------------
+# Linear system assembly
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Group:
+    """One factor with its rows ordered ``[pair rows (k2) | single rows (k1)]`` and the
+    per-solve constants to place them (see :class:`_System`). Packed columns follow
+    :meth:`Factor.packed`: column ``e * K + k``."""
+
+    factor: Factor
+    k2: int
+    k1: int
+    gather_index: Tensor  # (B, 4, arity * K) into the component-major poses + world frame
+    pair_cols: Tensor  # (B, 4 * arity + 1, dim * k2) rows of the transposed pair Jacobian
+    pair_row0: int
+    single_rows: Tensor | None  # (B, 5, dim * k1): free slot's 4 entries + residual (arity 2)
+    single_pose: Tensor  # (B, dim * k1) pose of each single column (M: no free pose)
+    scale: Tensor | None  # (B, 1, dim * K) sqrt(weight) when not all 1 (trivial loss only)
+
+
+@dataclass
+class _Linearization:
+    h: Tensor  # (B, n, n) undamped, identity on fixed variables
+    g: Tensor  # (B, n), the gradient J^T W r
+    cost: Tensor  # (B,)
+
+
+def _order_rows(f: Factor, is_pair: Tensor) -> tuple[Factor, int]:
+    """Reorder rows so each problem's pair rows come first (padding with inactive rows where
+    problems differ); returns the factor and the number of pair slots k2."""
+    b, k = is_pair.shape
+    n_pair = is_pair.sum(1)
+    k2 = int(n_pair.max()) if b and k else 0
+    if bool(is_pair[:, :k2].all()) and not bool(is_pair[:, k2:].any()):
+        return f, k2
+    order = torch.argsort((~is_pair).to(torch.int8), dim=1, stable=True)
+    k1 = int((k - n_pair).max())
+    pos2 = torch.arange(k2, device=order.device).expand(b, k2)
+    pos1 = n_pair.unsqueeze(1) + torch.arange(k1, device=order.device)
+    pos = torch.cat((pos2, pos1), dim=1)
+    valid = torch.cat((pos2 < n_pair.unsqueeze(1), pos1 < k), dim=1)
+    index = order.gather(1, pos.clamp(max=k - 1))
+    return f.select_rows(index, valid), k2
+
+
+def _split(t: Tensor, d: int, k: int, k2: int) -> tuple[Tensor, Tensor]:
+    """Split packed columns (B, C, d * K) into the pair part (B, C, d * k2) and the single part
+    (B, C, d * (K - k2)), each component-major."""
+    if d == 1:
+        return t[..., :k2], t[..., k2:]
+    v = t.reshape(t.shape[0], t.shape[1], d, k)
+    return (v[..., :k2].reshape(t.shape[0], t.shape[1], d * k2),
+            v[..., k2:].reshape(t.shape[0], t.shape[1], d * (k - k2)))
+
+
+class _System:
+    r"""Assembles :math:`H`, :math:`g` and the cost of all factors at poses ``x``.
+
+    Rows touching two free poses (*pair rows*) are scattered into a dense transposed Jacobian
+    (B, 4M + 2, R2) (pose columns, a trash column for fixed/world slots, the residual) and reduced
+    by one batched product. Rows touching one free pose (priors, extrinsics, tag-anchor ranges,
+    ranges to a fixed robot; *single rows*) only feed diagonal blocks: their outer products
+    :math:`J^T[J\ r]` are summed per pose by a one-hot matrix product, so the dense product is
+    not spent on them. All per-row arithmetic is component-major (rows along the last, contiguous
+    dimension), which keeps torch's elementwise kernels vectorized.
+    """
+
+    def __init__(self, x0: Tensor, fixed: Tensor, factors: Sequence[Factor],
+                 reuse_buffer: bool) -> None:
+        b, m = int(x0.shape[0]), int(x0.shape[1])
+        self.b, self.m, self.n = b, m, 4 * m
+        dev, dt = x0.device, x0.dtype
+        fixed_ext = torch.cat((fixed, torch.ones(b, 1, dtype=torch.bool, device=dev)), dim=1)
+        self.groups: list[_Group] = []
+        pair_rows, poses = 0, []
+        for f in factors:
+            a, d = f.arity, f.dim
+            free = self._free_slots(f, fixed_ext)
+            f, k2 = _order_rows(f, free.all(-1) if a == 2 else torch.zeros_like(free[..., 0]))
+            free = self._free_slots(f, fixed_ext)
+            k = f.num_rows
+            k1 = k - k2
+            idx = torch.where(f.indices < 0, m, f.indices)  # (B, K, A)
+            cols = torch.where(free.unsqueeze(-1), 4 * idx.unsqueeze(-1) +
+                               torch.arange(4, device=dev), self.n)  # (B, K, A, 4)
+            cols = torch.cat((cols.reshape(b, k, 4 * a),
+                              torch.full((b, k, 1), self.n + 1, dtype=cols.dtype, device=dev)),
+                             dim=-1).transpose(1, 2)  # (B, 4A + 1, K)
+            cols = cols.unsqueeze(2).expand(b, 4 * a + 1, d, k).reshape(b, 4 * a + 1, d * k)
+            pair_cols = _split(cols, d, k, k2)[0].contiguous()
+            slot = free[:, k2:].long().argmax(-1)  # free slot of single rows (0 if none)
+            has = free[:, k2:].any(-1)
+            pose = torch.where(has, idx[:, k2:].gather(2, slot.unsqueeze(-1)).squeeze(-1), m)
+            single_rows = None
+            if a == 2:
+                sr = torch.cat((4 * slot.unsqueeze(1) + torch.arange(4, device=dev)[:, None],
+                                torch.full((b, 1, k1), 8, dtype=torch.long, device=dev)), dim=1)
+                single_rows = sr.unsqueeze(2).expand(b, 5, d, k1).reshape(b, 5, d * k1)
+            single_pose = pose.unsqueeze(1).expand(b, d, k1).reshape(b, d * k1)
+            scale = None
+            if f.loss.is_trivial and not bool((f.weight == 1).all()):
+                scale = torch.sqrt(f.weight).repeat(1, d).unsqueeze(1)
+            gather_index = idx.transpose(1, 2).reshape(b, 1, a * k).expand(b, 4, a * k)
+            self.groups.append(_Group(f, k2, k1, gather_index, pair_cols, pair_rows,
+                                      single_rows, single_pose, scale))
+            pair_rows += k2 * d
+            poses.append(single_pose)
+        self.pair_rows = pair_rows
+        single_pose_all = torch.cat(poses, 1) if poses else \
+            torch.zeros(b, 0, dtype=torch.long, device=dev)
+        self.single_count = int(single_pose_all.shape[1])
+        self.onehot = torch.zeros(b, self.single_count, m + 1, dtype=dt, device=dev).scatter_(
+            2, single_pose_all.unsqueeze(-1), 1.0)
+        self.fixed_eye = torch.diag_embed(fixed.to(dt).repeat_interleave(4, dim=1)) \
+            if bool(fixed.any()) else None
+        self.world = x0.new_zeros(b, 1, 4)
+        self.buffer = x0.new_zeros(b, self.n + 2, pair_rows) if reuse_buffer else None
+
+    @staticmethod
+    def _free_slots(f: Factor, fixed_ext: Tensor) -> Tensor:
+        """(B, K, arity) bool: slot touches a free pose (world frame and fixed poses do not)."""
+        b, k, a = f.indices.shape
+        m = fixed_ext.shape[1] - 1
+        idx = torch.where(f.indices < 0, m, f.indices).reshape(b, k * a)
+        return ~fixed_ext.gather(1, idx).reshape(b, k, a)
+
+    def linearize(self, x: Tensor) -> _Linearization:
+        b, m, n = self.b, self.m, self.n
+        x_cm = torch.cat((x, self.world), dim=1).transpose(1, 2).contiguous()  # (B, 4, M+1)
+        jt = None
+        if self.pair_rows:
+            jt = self.buffer if self.buffer is not None else \
+                x.new_zeros(b, n + 2, self.pair_rows)
+        singles: list[Tensor] = []
+        extra: Tensor | None = None
+        for grp in self.groups:
+            f = grp.factor
+            k, d = f.num_rows, f.dim
+            src = f.packed(x_cm.gather(2, grp.gather_index))  # (B, 4A + 1, d * K)
+            scale = grp.scale
+            if not f.loss.is_trivial:
+                s = src[:, -1].reshape(b, d, k).square().sum(1)
+                rho, drho = f.loss.evaluate(s)
+                wd = f.weight * drho
+                pos = wd > 0
+                sw = torch.where(pos, torch.sqrt(torch.where(pos, wd, 1.0)), 0.0)
+                scale = sw.repeat(1, d).unsqueeze(1)
+                term = 0.5 * (f.weight * rho - wd * s).sum(-1)
+                extra = term if extra is None else extra + term
+            if scale is not None:
+                src = src * scale
+            pair, single = _split(src, d, k, grp.k2)
+            if grp.k2:
+                assert jt is not None
+                jt.narrow(2, grp.pair_row0, grp.k2 * d).scatter_(1, grp.pair_cols, pair)
+            if grp.k1:
+                singles.append(single if grp.single_rows is None else
+                               single.gather(1, grp.single_rows))
+        if jt is not None:
+            gram = torch.bmm(jt, jt.transpose(1, 2))
+            h, g, rr = gram[:, :n, :n], gram[:, :n, n + 1], gram[:, n + 1, n + 1]
+        else:
+            h, g, rr = x.new_zeros(b, n, n), x.new_zeros(b, n), x.new_zeros(b)
+        if singles:
+            s_all = torch.cat(singles, dim=2) if len(singles) > 1 else singles[0]  # (B, 5, S)
+            outer = (s_all[:, :4, None, :] * s_all[:, None, :, :]).reshape(b, 20, self.single_count)
+            per_pose = torch.bmm(outer, self.onehot).reshape(b, 4, 5, m + 1)
+            if m:
+                h.reshape(b, m, 4, m, 4).diagonal(dim1=1, dim2=3).add_(per_pose[:, :, :4, :m])
+                g = g + per_pose[:, :, 4, :m].transpose(1, 2).reshape(b, n)
+            rr = rr + s_all[:, 4].square().sum(-1)
+        if self.fixed_eye is not None:
+            h = h + self.fixed_eye
+        cost = 0.5 * rr if extra is None else 0.5 * rr + extra
+        return _Linearization(h, g, cost)
+
+
+# ----------------------------------------------------------------------------------------------
+# Solver
+# ----------------------------------------------------------------------------------------------
+
+
+def _check_inputs(x0: Tensor, fixed: Tensor | None, factors: Sequence[Factor],
+                  options: LMOptions) -> Tensor:
+    check_tensor("x0", x0)
+    check_float("x0", x0)
+    if x0.dim() != 3 or x0.shape[-1] != 4:
+        raise ValueError(f"x0 has shape {tuple(x0.shape)}; expected (B, M, 4) poses "
+                         "(x, y, z, yaw)")
+    check_finite("x0", x0)
+    b, m = int(x0.shape[0]), int(x0.shape[1])
+    if fixed is None:
+        fixed = torch.zeros(b, m, dtype=torch.bool, device=x0.device)
+    check_tensor("fixed", fixed)
+    if fixed.dtype != torch.bool:
+        raise ValueError(f"fixed has dtype {fixed.dtype}; expected torch.bool")
+    check_shape("fixed", fixed, (b, m))
+    if not isinstance(options, LMOptions):
+        raise ValueError(f"options must be an LMOptions; got {type(options).__name__}")
+    for n, f in enumerate(factors):
+        if not isinstance(f, Factor):
+            raise ValueError(f"factors[{n}] is a {type(f).__name__}; expected a Factor")
+        if f.batch_size != b:
+            raise ValueError(f"factors[{n}] ({type(f).__name__}) has batch size {f.batch_size}; "
+                             f"x0 has {b}")
+        if f.dtype != x0.dtype:
+            raise ValueError(f"factors[{n}] ({type(f).__name__}) has dtype {f.dtype}; x0 has "
+                             f"{x0.dtype}")
+        top = f.max_index()
+        if top >= m:
+            raise ValueError(f"factors[{n}] ({type(f).__name__}) uses pose index {top}; x0 has "
+                             f"M = {m} poses (indices 0..{m - 1}, or -1 for the world frame)")
+    return fixed
+
+
+def _np(t: Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy().astype(np.float64, copy=False)
+
+
+def _damped_step(lin: _Linearization, lam: np.ndarray, options: LMOptions
+                 ) -> tuple[Tensor, Tensor, np.ndarray]:
+    """Solve :math:`(H + \\lambda D)\\,\\delta' = g` (the step is :math:`-\\delta'`).
+
+    Returns (delta', D, ok); ``lam`` is raised in place for problems whose factorization failed.
+    """
+    h = lin.h
+    diag = h.diagonal(dim1=1, dim2=2)
+    dmp = diag.clamp_min(options.min_diagonal)
+
+    def damped(lam_: np.ndarray) -> Tensor:
+        if not lam_.any():
+            return h
+        lam_t = torch.from_numpy(lam_).to(dtype=h.dtype, device=h.device).unsqueeze(-1)
+        return torch.diagonal_scatter(h, torch.addcmul(diag, lam_t, dmp), 0, 1, 2)
+
+    chol, info = torch.linalg.cholesky_ex(damped(lam))
+    ok = info.cpu().numpy() == 0
+    if not ok.all():
+        with torch.no_grad():
+            for _ in range(5):
+                bad = ~ok
+                lam[bad] = np.maximum(lam[bad] * 10.0, options.init_lambda)
+                ok = torch.linalg.cholesky_ex(damped(lam))[1].cpu().numpy() == 0
+                if ok.all():
+                    break
+        ok_t = torch.from_numpy(ok).to(h.device)
+        eye = torch.eye(h.shape[-1], dtype=h.dtype, device=h.device)
+        chol = torch.linalg.cholesky_ex(torch.where(ok_t[:, None, None], damped(lam), eye))[0]
+        delta = torch.cholesky_solve(lin.g.unsqueeze(-1), chol).squeeze(-1)
+        return torch.where(ok_t.unsqueeze(-1), delta, 0.0), dmp, ok
+    return torch.cholesky_solve(lin.g.unsqueeze(-1), chol).squeeze(-1), dmp, ok
+
+
+def _select(mask: Tensor, new: _Linearization, old: _Linearization) -> _Linearization:
+    return _Linearization(torch.where(mask[:, None, None], new.h, old.h),
+                          torch.where(mask[:, None], new.g, old.g),
+                          torch.where(mask, new.cost, old.cost))
+
+
+def _marginals(h: Tensor, fixed: Tensor) -> Tensor:
+    """Diagonal 4x4 blocks of :math:`H^{-1}` (B, M, 4, 4); zeros for fixed, NaN if singular."""
+    b, n = h.shape[0], h.shape[1]
+    m = n // 4
+    chol, info = torch.linalg.cholesky_ex(h)
+    ok = info == 0
+    if not bool(ok.all()):
+        eye = torch.eye(n, dtype=h.dtype, device=h.device)
+        chol = torch.linalg.cholesky_ex(torch.where(ok[:, None, None], h, eye))[0]
+    inv = torch.cholesky_inverse(chol)
+    blocks = inv.reshape(b, m, 4, m, 4).diagonal(dim1=1, dim2=3).permute(0, 3, 1, 2)
+    blocks = torch.where(fixed[:, :, None, None], 0.0, blocks)
+    return torch.where(ok[:, None, None, None], blocks, float("nan"))
+
+
+def _wrap_free(x: Tensor, fixed: Tensor) -> Tensor:
+    wrapped = torch.cat((x[..., :3], wrap_angle(x[..., 3:])), dim=-1)
+    return torch.where(fixed.unsqueeze(-1), x, wrapped)
+
+
+def solve_pgo(x0: Tensor, factors: Sequence[Factor], fixed: Tensor | None = None,
+              options: LMOptions | None = None, differentiable: bool = False) -> PGOResult:
+    """Minimize the factors' cost over the free poses of every problem (see module doc).
+
+    Shapes: ``x0`` (B, M, 4) initial poses (finite); ``fixed`` (B, M) bool, True = held constant
+    (None: all free); every factor has batch size B and the dtype of ``x0``.
+    """
+    options = options if options is not None else LMOptions()
+    fixed = _check_inputs(x0, fixed, list(factors), options)
+    grad_mode = torch.enable_grad() if differentiable else torch.no_grad()
+    with grad_mode:
+        return _solve(x0, list(factors), fixed, options, differentiable)
+
+
+def _solve(x0: Tensor, factors: list[Factor], fixed: Tensor, options: LMOptions,
+           differentiable: bool) -> PGOResult:
+    b, m = int(x0.shape[0]), int(x0.shape[1])
+    dev = x0.device
+    eps = float(torch.finfo(x0.dtype).eps)
+    tol, step_tol = max(options.tol, 4 * eps), max(options.step_tol, 4 * eps)
+    lm = options.method == "lm"
+    system = _System(x0, fixed, factors, reuse_buffer=not differentiable)
+    x = x0
+    lin = system.linearize(x)
+    history = [lin.cost]
+    cost = _np(lin.cost).copy()
+    converged = ~(~fixed).any(dim=1).cpu().numpy()
+    if m:
+        converged |= np.abs(_np(lin.g)).max(1) <= options.grad_tol
+    active = ~converged
+    lam = np.full(b, options.init_lambda if lm else 0.0)
+    nu = np.full(b, 2.0)
+    iterations = np.zeros(b, dtype=np.int64)
+    for _ in range(options.max_iterations):
+        if not active.any():
+            break
+        lam_used = lam.copy() if lm else np.zeros(b)
+        delta, dmp, ok = _damped_step(lin, lam_used, options)
+        x_new = x - delta.reshape(b, m, 4)
+        new = system.linearize(x_new)
+        new_cost = _np(new.cost)
+        d_np = _np(delta)
+        actual = cost - new_cost
+        if lm:
+            accept = ok & active & (actual > 0)
+        else:
+            accept = ok & active & np.isfinite(new_cost)
+        iterations += active
+        x_scale = np.abs(_np(x)).reshape(b, -1).max(1)
+        small_step = np.abs(d_np).max(1) <= step_tol * (x_scale + step_tol)
+        small_decrease = accept & (actual <= tol * np.abs(cost))
+        if lm:  # predicted decrease 0.5 d'(lambda D d' + g), from the old g
+            pred = 0.5 * (lam_used * (_np(dmp) * d_np * d_np).sum(1) + (_np(lin.g) * d_np).sum(1))
+        if accept.all():
+            x, lin = x_new, new
+        elif accept.any():
+            mask = torch.from_numpy(accept).to(dev)
+            x = torch.where(mask[:, None, None], x_new, x)
+            lin = _select(mask, new, lin)
+        cost = np.where(accept, new_cost, cost)
+        small_grad = np.abs(_np(lin.g)).max(1) <= options.grad_tol
+        converged |= active & (small_step | small_decrease | small_grad)
+        active &= ~converged
+        if lm:
+            lam, nu = _update_lambda(lam_used, nu, accept, active, actual, pred, options)
+            active &= lam < options.max_lambda
+        history.append(lin.cost)
+    x_out = _wrap_free(x, fixed)
+    if options.covariance and m > 0:
+        cov = _marginals(lin.h, fixed)
+    else:
+        cov = x0.new_zeros(b, m, 4, 4)
+    return PGOResult(x_out, lin.cost, torch.from_numpy(iterations).to(dev),
+                     torch.from_numpy(converged).to(dev), cov, torch.stack(history))
+
+
+def _update_lambda(lam: np.ndarray, nu: np.ndarray, accept: np.ndarray, active: np.ndarray,
+                   actual: np.ndarray, pred: np.ndarray, options: LMOptions
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Nielsen's damping update (see module doc)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.where(pred > 0, actual / np.where(pred > 0, pred, 1.0), 1.0)
+    shrink = np.maximum(1.0 - (2.0 * rho - 1.0) ** 3, 1.0 / 3.0)
+    lam_new = np.where(accept, lam * shrink, np.where(active, lam * nu, lam))
+    nu_new = np.where(accept, 2.0, np.where(active, nu * 2.0, nu))
+    return np.clip(lam_new, options.min_lambda, options.max_lambda), nu_new

@@ -1,0 +1,147 @@
+"""The evaluation suite behind ``amber eval``: scenes and real recordings x methods -> table.
+
+Protocol (the paper's, for every method alike): each simulated scene has a ``finetune`` and a
+``test`` trajectory (:mod:`amber_loc.data.scenes`); a real recording is split into a first part
+(``finetune_fraction`` of its frames, or its first sequence when the loader returns several) and
+the rest. Methods may calibrate on the fine-tuning part with its ground truth: the baselines
+estimate one global range bias (median range error there), the standard calibration of a UWB
+deployment. Scores are on the test part only; the Cramer-Rao bound is reported beside every
+simulated result.
+
+Methods: ``oracle`` (ground truth), ``ekf`` (anchor tasks only), ``pgo`` (nearest-neighbour
+bearing association), ``pgo-truth`` (PGO with the ground-truth association: an upper bound for
+the association step).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from collections.abc import Sequence as Seq
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .crlb import sequence_crlb
+from .data.sequence import Sequence
+from .evaluate import frame_errors, markdown_table, plot_errors, plot_trajectories, run_tracker
+from .trackers import EKFOptions, EKFTracker, OracleTracker, PGOOptions, PGOTracker, Tracker
+
+__all__ = ["Calibration", "calibrate", "METHODS", "EvalCase", "scene_case", "real_cases",
+           "run_suite", "write_json"]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What a baseline may learn from the fine-tuning part: a global range bias (m)."""
+
+    bias: float = 0.0
+
+
+def calibrate(seq: Sequence) -> Calibration:
+    """Median of (measured - true) over valid, non-outlier ranges of ``seq``."""
+    a = seq.arrays
+    ok = a["range_valid"] & ~a["gt_range_outlier"]
+    if not ok.any():
+        return Calibration(0.0)
+    return Calibration(float(np.median((a["range_value"] - a["gt_range_true"])[ok])))
+
+
+def _applicable_ekf(seq: Sequence) -> bool:
+    return seq.layout.num_anchors > 0
+
+
+MethodFactory = Callable[[Calibration], Tracker]
+METHODS: dict[str, tuple[MethodFactory, Callable[[Sequence], bool]]] = {
+    "oracle": (lambda c: OracleTracker(), lambda s: True),
+    "ekf": (lambda c: EKFTracker(EKFOptions(bias=c.bias)), _applicable_ekf),
+    "pgo": (lambda c: PGOTracker(PGOOptions(bias=c.bias)), lambda s: True),
+    "pgo-truth": (lambda c: PGOTracker(PGOOptions(bias=c.bias, association="truth")),
+                  lambda s: s.arrays["bearing_valid"].any()),
+}
+
+
+@dataclass(frozen=True)
+class EvalCase:
+    name: str
+    finetune: Sequence
+    test: Sequence
+
+
+def scene_case(name: str, frames: int | None = None) -> EvalCase:
+    """Simulate a test scene's two trajectories (``frames`` caps the test length)."""
+    from .data.scenes import load_scene, simulate
+    scene = load_scene(name)
+    return EvalCase(name, simulate(scene, "finetune"), simulate(scene, "test", frames=frames))
+
+
+def real_cases(spec: str, max_frames: int | None = None,
+               finetune_fraction: float = 0.25) -> list[EvalCase]:
+    """Fine-tune/test cases of one real recording spec (see :func:`~.data.real.load_real`)."""
+    from .data.real import load_real
+    seqs = load_real(spec)
+    kind = seqs[0].meta.get("source", seqs[0].name)
+    if len(seqs) >= 2:
+        pairs = [(seqs[0], s) for s in seqs[1:]]
+    else:
+        cut = max(1, int(len(seqs[0]) * finetune_fraction))
+        pairs = [(seqs[0].slice(0, cut), seqs[0].slice(cut))]
+    out = []
+    for k, (ft, te) in enumerate(pairs):
+        if max_frames is not None and len(te) > max_frames:
+            te = te.slice(0, max_frames, name=te.name)
+        out.append(EvalCase(f"real:{kind}" + (f"#{k}" if len(pairs) > 1 else ""), ft, te))
+    return out
+
+
+def _run_method(method: str, case: EvalCase, cal: Calibration):
+    factory, _ = METHODS[method]
+    t0 = time.perf_counter()
+    estimates = run_tracker(factory(cal), case.test)
+    seconds = time.perf_counter() - t0
+    return estimates, frame_errors(estimates, case.test), seconds
+
+
+def run_suite(cases: Seq[EvalCase], methods: Seq[str], plot_dir: Path | None = None,
+              crlb_every: int = 5, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Every applicable method on every case: result rows (``scene, method, rmse_m, crlb_m,
+    frames, valid_fraction, ms_per_frame``); plots per case when ``plot_dir`` is given."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; allowed: {sorted(METHODS)}")
+    rows: list[dict[str, Any]] = []
+    for case in cases:
+        cal = calibrate(case.finetune)
+        crlb = sequence_crlb(case.test, every=crlb_every)
+        ests, errs = {}, {}
+        for m in methods:
+            if not METHODS[m][1](case.test):
+                log(f"  {case.name}: {m} not applicable")
+                continue
+            ests[m], errs[m], sec = _run_method(m, case, cal)
+            rows.append({"scene": case.name, "method": m, "rmse_m": errs[m].rmse,
+                         "crlb_m": crlb, "frames": len(case.test),
+                         "valid_fraction": errs[m].valid_fraction,
+                         "ms_per_frame": 1000.0 * sec / max(len(case.test), 1),
+                         "calibrated_bias_m": cal.bias})
+            log(f"  {case.name}: {m} rmse {errs[m].rmse:.3f} m ({sec:.1f} s)")
+        if plot_dir is not None and ests:
+            safe = case.name.replace(":", "_").replace("#", "_")
+            plot_trajectories(case.test, ests, Path(plot_dir) / f"{safe}_trajectory.png")
+            plot_errors(errs, case.test.arrays["time"], Path(plot_dir) / f"{safe}_error.png",
+                        title=case.name)
+    return rows
+
+
+def write_json(rows: Seq[dict[str, Any]], path: str | Path) -> Path:
+    """Atomically write ``{"results": rows}`` (and the markdown table) to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps({"results": list(rows), "table": markdown_table(rows)}, indent=2)
+                   + "\n")
+    tmp.replace(path)
+    return path

@@ -1,0 +1,268 @@
+"""Pose-graph-optimization tracker: a sliding prior plus this frame's ranges and bearings.
+
+Per frame and per view (the map frame with anchors; otherwise every robot's own frame, all views
+solved in ONE batched Levenberg-Marquardt call):
+
+1. prior: the last estimate propagated by odometry (:func:`~.init.propagate`), covariance grown
+   by process noise; on the first frame, after a gap of ``reinit_gap`` s, or after divergence,
+   re-initialized by multilateration (map) or MDS + bearings (robot frame);
+2. association of the anonymous bearings: ``nearest`` (each detection to the robot whose
+   predicted bearing is closest in cosine, mutual best, above ``cos_threshold``: the paper's
+   "handcraft" matcher), ``truth`` (upper bound, reads the ground truth) or ``none``;
+3. the unified problem (:func:`~amber_loc.problem.build_problem`) turned into factors: a pose
+   prior per base robot, a robust (Huber) range factor per range, a bearing factor per associated
+   detection; the reference robot is an extra pose held fixed at the identity;
+   Before that, a robot-frame view checks whether a rotation/reflection about its reference
+   explains the reference's own bearings clearly better (ranges cannot tell those apart);
+4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
+   whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from amber_env.measurements import GroundTruth, MeasurementFrame
+
+from ..pgo import BearingFactor, LMOptions, PosePrior, RangeFactor, RobustLoss, solve_pgo
+from ..problem import REF_MAP, ProblemBatch, batch_problems, build_problem
+from .base import UNKNOWN_VAR, Estimate, sanitize
+from .init import (
+    init_map_poses,
+    init_relative_poses,
+    propagate,
+    resolve_rotation,
+    vote_yaws,
+)
+
+__all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread"]
+
+
+@contextmanager
+def single_thread() -> Iterator[None]:
+    """Run torch ops on one intra-op thread, restoring the caller's setting afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@dataclass(frozen=True)
+class PGOOptions:
+    range_sigma: float = 0.1
+    bias: float = 0.0
+    bearing_sigma_deg: float = 1.0
+    huber_scale: float = 2.0
+    iterations: int = 10
+    association: str = "nearest"
+    cos_threshold: float = 0.99
+    decentralized: bool = True
+    q_vel: float = 0.1
+    q_yaw: float = 0.1
+    q_walk: float = 1.0
+    q_walk_yaw: float = 1.0
+    init_sigma: tuple[float, float] = (2.0, 3.14)
+    divergence_cost: float = 50.0
+    reinit_gap: float = 2.5
+
+    def __post_init__(self) -> None:
+        if self.association not in ("nearest", "truth", "none"):
+            raise ValueError(f"PGOOptions.association={self.association!r}; allowed "
+                             f"'nearest', 'truth', 'none'")
+        for name in ("range_sigma", "bearing_sigma_deg", "huber_scale", "cos_threshold",
+                     "divergence_cost", "reinit_gap"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"PGOOptions.{name}={v!r} must be a positive number")
+        if not isinstance(self.iterations, int) or self.iterations < 1:
+            raise ValueError(f"PGOOptions.iterations={self.iterations!r} must be an int >= 1")
+
+
+def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
+                      cos_threshold: float) -> np.ndarray:
+    """(N, K) robot index per detection from predicted bearings of ``poses`` (N, 4) (any common
+    frame): mutual best cosine above the threshold, else -1 (unmatched); -2 padding."""
+    b = frame.bearings
+    n, k = b.valid.shape
+    out = np.where(b.valid, -1, -2)
+    if k == 0 or not b.valid.any():
+        return out
+    d = poses[None, :, :3] - poses[:, None, :3]  # (obs, tgt, 3)
+    c, s = np.cos(poses[:, 3])[:, None], np.sin(poses[:, 3])[:, None]
+    body = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]],
+                    -1)
+    unit = body / np.maximum(np.linalg.norm(body, axis=-1, keepdims=True), 1e-9)
+    cos = np.einsum("okc,otc->okt", b.vectors, unit)  # (obs, det, tgt)
+    cos[:, :, np.arange(n)] = np.where(np.eye(n, dtype=bool)[:, None, :], -2.0,
+                                       cos[:, :, np.arange(n)])
+    cos = np.where(b.valid[..., None], cos, -2.0)
+    best_t = cos.argmax(2)
+    best_d = cos.argmax(1)  # (obs, tgt)
+    obs, det = np.nonzero(b.valid)
+    tgt = best_t[obs, det]
+    mutual = best_d[obs, tgt] == det
+    ok = mutual & (cos[obs, det, tgt] >= cos_threshold)
+    out[obs[ok], det[ok]] = tgt[ok]
+    return out
+
+
+def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64):
+    """Initial poses (P, B+1, 4), factors and the fixed mask for a problem batch. Pose ``B`` of
+    every problem is its reference (identity, fixed)."""
+    t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731 - local shorthand
+    p, b = batch.base_mask.shape
+    ref = b
+    x0 = torch.zeros((p, b + 1, 4), dtype=dtype)
+    x0[:, :b] = t(batch.prior)
+    fixed = torch.ones((p, b + 1), dtype=torch.bool)
+    fixed[:, :b] = torch.as_tensor(~batch.base_mask)
+    cov = batch.prior_cov + np.eye(4) * 1e-9
+    sqrt_info = np.linalg.cholesky(np.linalg.inv(cov)).swapaxes(-1, -2)
+    idx = torch.as_tensor(np.broadcast_to(np.arange(b), (p, b)).copy())
+    factors = [PosePrior(idx, t(batch.prior), sqrt_info=t(sqrt_info),
+                         mask=torch.as_tensor(batch.base_mask))]
+    huber = RobustLoss("huber", opt.huber_scale)
+    factors.append(RangeFactor(torch.as_tensor(batch.range_i), torch.as_tensor(batch.range_j),
+                               t(batch.range_value - opt.bias), t(batch.range_sigma),
+                               a=t(batch.range_a), b=t(batch.range_b),
+                               mask=torch.as_tensor(batch.range_mask), loss=huber))
+    if batch.bearing_mask.any():
+        ob = np.where(batch.bearing_obs < 0, ref, batch.bearing_obs)
+        tg = np.where(batch.bearing_tgt < 0, ref, batch.bearing_tgt)
+        vec = np.where(batch.bearing_mask[..., None], batch.bearing_vec, [1.0, 0.0, 0.0])
+        factors.append(BearingFactor(torch.as_tensor(ob), torch.as_tensor(tg), t(vec),
+                                     float(np.radians(opt.bearing_sigma_deg)),
+                                     mask=torch.as_tensor(batch.bearing_mask), loss=huber))
+    return x0, factors, fixed
+
+
+class PGOTracker:
+    """Sliding-window-of-one PGO over every view, batched; see the module docstring."""
+
+    name = "pgo"
+
+    def __init__(self, options: PGOOptions | None = None, seed: int = 0) -> None:
+        self.opt = options or PGOOptions()
+        self.seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self.poses = np.zeros((0, 0, 4))
+        self.cov = np.zeros((0, 0, 4, 4))
+        self.alive = np.zeros(0, bool)  # per view
+        self.refs = np.zeros(0, np.int64)
+        self.t_prev: float | None = None
+        self._rng = np.random.default_rng(self.seed)
+
+    def _views(self, frame: MeasurementFrame) -> np.ndarray:
+        n = frame.layout.num_robots
+        if frame.layout.num_anchors:
+            return np.array([REF_MAP])
+        return np.arange(n) if self.opt.decentralized else np.array([0])
+
+    def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
+        n = frame.layout.num_robots
+        refs = self._views(frame)
+        if not np.array_equal(refs, self.refs) or self.poses.shape[1] != n:
+            self.refs = refs
+            self.poses = np.zeros((refs.size, n, 4))
+            self.cov = np.tile(UNKNOWN_VAR * np.eye(4), (refs.size, n, 1, 1))
+            self.alive = np.zeros(refs.size, bool)
+        dt = 0.0 if self.t_prev is None else frame.time - self.t_prev
+        self.t_prev = frame.time
+        if dt > self.opt.reinit_gap or dt < 0:
+            self.alive[:] = False
+        self._predict(frame, dt)
+        problems, assoc_used = [], self.opt.association
+        for v, ref in enumerate(refs):
+            assoc = self._association(frame, v, truth)
+            problems.append(build_problem(frame, ref=int(ref), association=assoc,
+                                          prior=self.poses[v], prior_cov=self.cov[v],
+                                          ref_pose=None if ref == REF_MAP else np.zeros(4),
+                                          range_sigma=self.opt.range_sigma))
+        res = self._solve(problems)
+        return Estimate(frame.time, refs.copy(), *res, {"association": assoc_used})
+
+    def _predict(self, frame: MeasurementFrame, dt: float) -> None:
+        o = self.opt
+        for v, ref in enumerate(self.refs):
+            if not self.alive[v]:
+                self._initialize(frame, v, int(ref))
+            elif dt > 0:
+                self.poses[v], self.cov[v] = propagate(self.poses[v], self.cov[v], frame, dt,
+                                                       int(ref), o.q_vel, o.q_yaw, o.q_walk,
+                                                       o.q_walk_yaw)
+            if ref != REF_MAP and self.alive[v]:
+                self.poses[v] = resolve_rotation(self.poses[v], frame, int(ref))
+            self._vote_uncertain_yaws(frame, v, int(ref))
+
+    def _vote_uncertain_yaws(self, frame: MeasurementFrame, v: int, ref: int) -> None:
+        """Headings still unknown (variance above 0.25 rad^2) from the robots' own bearings."""
+        unsure = np.nonzero(self.cov[v][:, 3, 3] > 0.25)[0]
+        unsure = unsure[unsure != ref]
+        if unsure.size:
+            voted = vote_yaws(self.poses[v], frame, unsure)
+            changed = unsure[voted[unsure, 3] != self.poses[v][unsure, 3]]
+            self.poses[v][changed, 3] = voted[changed, 3]
+            self.cov[v][changed, 3, :] = 0.0  # a fresh heading: uncorrelated, 0.3 rad
+            self.cov[v][changed, :, 3] = 0.0
+            self.cov[v][changed, 3, 3] = 0.1
+
+    def _initialize(self, frame: MeasurementFrame, v: int, ref: int) -> None:
+        s_pos, s_yaw = self.opt.init_sigma
+        if ref == REF_MAP:
+            poses, found = init_map_poses(frame, self._rng)
+            sig = np.where(found, s_pos, 10.0)
+        else:
+            poses, sig = init_relative_poses(frame, ref), np.full(frame.layout.num_robots, s_pos)
+        self.poses[v] = poses
+        self.cov[v] = np.zeros_like(self.cov[v])
+        self.cov[v][:, [0, 1, 2], [0, 1, 2]] = (sig ** 2)[:, None]
+        self.cov[v][:, 3, 3] = s_yaw ** 2
+        if ref != REF_MAP:
+            self.poses[v][ref] = 0.0
+            self.cov[v][ref] = 1e-9 * np.eye(4)
+        self.alive[v] = True
+
+    def _association(self, frame: MeasurementFrame, v: int,
+                     truth: GroundTruth | None) -> np.ndarray | None:
+        mode = self.opt.association
+        if mode == "none":
+            return None
+        if mode == "truth":
+            if truth is None:
+                raise ValueError("association='truth' needs truth=GroundTruth in update()")
+            return truth.bearing_robot
+        return associate_nearest(frame, self.poses[v], self.opt.cos_threshold)
+
+    def _solve(self, problems) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        batch = batch_problems(problems)
+        x0, factors, fixed = batch_factors(batch, self.opt)
+        with single_thread():  # tiny dense systems: threading only adds contention
+            out = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=self.opt.iterations))
+        x = out.x.numpy()
+        cov = out.covariance.numpy()
+        rows = batch.base_mask.sum(1) * 4 + batch.range_mask.sum(1) + 3 * batch.bearing_mask.sum(1)
+        mean_cost = 2.0 * out.cost.numpy() / np.maximum(rows, 1)
+        for v, prob in enumerate(problems):
+            nb = prob.num_base
+            ok = np.isfinite(x[v, :nb]).all() and mean_cost[v] < self.opt.divergence_cost
+            if not ok:
+                self.alive[v] = False
+                continue
+            self.poses[v][prob.base_robots] = x[v, :nb]
+            c = cov[v, :nb]
+            good = np.isfinite(c).all((-1, -2))
+            self.cov[v][prob.base_robots] = np.where(good[:, None, None], c,
+                                                     self.cov[v][prob.base_robots])
+        valid = np.repeat(self.alive[:, None], self.poses.shape[1], 1)
+        poses, cov_out, valid = sanitize(self.poses.copy(), self.cov.copy(), valid)
+        self.poses[:, :, 3] = poses[:, :, 3]
+        return poses, cov_out, valid
