@@ -365,6 +365,26 @@ def test_gradcheck_unrolled_solver():
     assert torch.autograd.gradcheck(_unrolled, args, eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+def test_gradcheck_robust_mixed_factors():
+    """Huber ranges, bearings, extrinsic and mutual-state terms; gradients w.r.t. bearing
+    vectors and relative-position measurements through 3 unrolled iterations."""
+    truth, x0, fixed, factors = mixed_problem(1, 3, 12, loss=RobustLoss("huber", 1.0))
+    prior, point, ranges, bearings, rel = factors
+
+    def run(u, z):
+        bf = BearingFactor(bearings.indices[..., 0], bearings.indices[..., 1], u, 0.01,
+                           bearings.camera, bearings.target)
+        rf = RelativePositionFactor(rel.indices[..., 0], rel.indices[..., 1], z,
+                                    sqrt_info=rel.whitening.full)
+        out = solve_pgo(x0, [prior, point, ranges, bf, rf], fixed,
+                        LMOptions(max_iterations=3), differentiable=True)
+        return out.x[:, 1:], out.cost
+
+    args = (bearings.measured.clone().requires_grad_(True),
+            rel.measured.clone().requires_grad_(True))
+    assert torch.autograd.gradcheck(run, args, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
 def test_gradients_flow_to_measurements_and_sigmas_only_when_asked():
     _, _, _, _, meas, mean, _ = _tiny_problem()
     meas = meas.clone().requires_grad_(True)

@@ -183,7 +183,16 @@ def test_prior_wraps_yaw():
         x = torch.tensor([[[0.0, 0.0, 0.0, yaw]]], dtype=F64)
         e = f.residual(f.gather(x))[0, 0, 3].item()
         assert e == pytest.approx(want, abs=1e-12)
-        assert -math.pi <= e <= math.pi
+        assert -math.pi <= e < math.pi
+    yaws = torch.linspace(-12, 12, 97, dtype=F64)
+    f0 = PosePrior(torch.zeros(97, 1, dtype=torch.long), torch.zeros(97, 1, 4, dtype=F64),
+                   sigma=1.0)
+    x = torch.zeros(97, 1, 4, dtype=F64)
+    x[:, 0, 3] = yaws
+    e = f0.residual(f0.gather(x))[:, 0, 3]
+    assert (e.abs() <= math.pi + 1e-12).all()
+    torch.testing.assert_close(torch.cos(e), torch.cos(yaws))
+    torch.testing.assert_close(torch.sin(e), torch.sin(yaws))
     a = torch.linspace(-20, 20, 101, dtype=F64)
     w = wrap_angle(a)
     assert (w >= -math.pi).all() and (w < math.pi).all()

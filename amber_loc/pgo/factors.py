@@ -302,8 +302,8 @@ class Factor(ABC):
 
 class PosePrior(Factor):
     r"""Prior on a pose: :math:`r = L\,(p_i - \bar p,\ \mathrm{wrap}(\psi_i - \bar\psi))`, the
-    yaw difference wrapped to :math:`[-\pi, \pi]` (nearest multiple of :math:`2\pi` removed);
-    :math:`\partial r/\partial x_i = L`.
+    yaw difference wrapped to :math:`[-\pi, \pi)` (:math:`e - 2\pi\lfloor e/2\pi +
+    \tfrac12\rfloor`); :math:`\partial r/\partial x_i = L`.
 
     Shapes: ``i`` (B, K) int; ``mean`` (B, K, 4); ``sigma`` (B, K, 4), (B, K) or a float, *or*
     ``sqrt_info`` (B, K, 4, 4); ``mask`` (B, K) bool or float weight.
@@ -330,32 +330,37 @@ class PosePrior(Factor):
         self._jac = self.whitening.matrix().unsqueeze(-2)  # (B, K, 4, 1, 4), constant
         self._yaw = torch.tensor([0.0, 0.0, 0.0, 1.0 / TWO_PI], dtype=dt, device=dev)
         self._period = torch.tensor([0.0, 0.0, 0.0, TWO_PI], dtype=dt, device=dev)
-        self._packed_jac: Tensor | None = None
-        if self.whitening.diag is not None:  # fast packed path, component-major constants
-            b, k = self.batch_size, self.num_rows
-            isig = self.whitening.diag.transpose(1, 2)  # (B, 4, K)
-            self._isig_cm = isig
-            self._mean_cm = self.mean.transpose(1, 2)
-            self._yaw_cm = self._yaw.reshape(1, 4, 1)
-            self._period_cm = self._period.reshape(1, 4, 1)
-            eye = torch.eye(4, dtype=dt, device=dev).reshape(1, 4, 4, 1)
-            self._packed_jac = (eye * isig.unsqueeze(1)).reshape(b, 4, 4 * k)
+        self._half = torch.tensor(0.5, dtype=dt, device=dev)
+        # component-major constants of the packed form: column d * K + k, entry c = L_k[d, c]
+        b, k = self.batch_size, self.num_rows
+        self._mean_cm = self.mean.transpose(1, 2)
+        self._yaw_cm = self._yaw.reshape(1, 4, 1)
+        self._period_cm = self._period.reshape(1, 4, 1)
+        if self.whitening.diag is not None:
+            self._isig_cm = self.whitening.diag.transpose(1, 2)  # (B, 4, K)
+        self._packed_jac = self.whitening.matrix().permute(0, 3, 2, 1).reshape(b, 4, 4 * k)
 
     def error(self, poses: Tensor) -> Tensor:
         """Unwhitened error (B, K, 4) with wrapped yaw."""
         e = poses[:, :, 0] - self.mean
-        return torch.addcmul(e, self._period, torch.round(e * self._yaw), value=-1.0)
+        turns = torch.floor(torch.addcmul(self._half, e, self._yaw))  # 0 for x, y, z
+        return torch.addcmul(e, self._period, turns, value=-1.0)
 
     def linearize(self, poses: Tensor) -> tuple[Tensor, Tensor]:
         return self.whitening.residual(self.error(poses)), self._jac
 
     def packed(self, poses_cm: Tensor) -> Tensor:
-        if self._packed_jac is None:
-            return super().packed(poses_cm)
         e = poses_cm - self._mean_cm
-        e = torch.addcmul(e, self._period_cm, torch.round(e * self._yaw_cm), value=-1.0)
-        r = (e * self._isig_cm).reshape(self.batch_size, 1, 4 * self.num_rows)
-        return torch.cat((self._packed_jac, r), dim=1)
+        turns = torch.floor(torch.addcmul(self._half, e, self._yaw_cm))
+        e = torch.addcmul(e, self._period_cm, turns, value=-1.0)
+        if self.whitening.diag is not None:
+            r = e * self._isig_cm
+        else:
+            assert self.whitening.full is not None
+            r = (self.whitening.full @ e.transpose(1, 2).unsqueeze(-1)).squeeze(-1)
+            r = r.transpose(1, 2)
+        return torch.cat((self._packed_jac, r.reshape(self.batch_size, 1, 4 * self.num_rows)),
+                         dim=1)
 
 
 class PointFactor(Factor):
@@ -459,7 +464,8 @@ class RangeFactor(Factor):
 
     def packed(self, poses_cm: Tensor) -> Tensor:
         k = self.num_rows
-        c, s = torch.cos(poses_cm[:, 3:]), torch.sin(poses_cm[:, 3:])  # (B, 1, 2K)
+        yaw = poses_cm[:, 3:]
+        c, s = torch.cos(yaw), torch.sin(yaw)  # (B, 1, 2K)
         a1, a2, a3 = self._terms_cm
         w = torch.addcmul(torch.addcmul(poses_cm[:, :3] + a3, c, a1), s, a2)  # (B, 3, 2K)
         dw = torch.addcmul(c * a2, s, a1, value=-1.0)
@@ -471,7 +477,7 @@ class RangeFactor(Factor):
         ui = d * (self._isig_cm / dist)
         jy_i = (ui * dw[..., :k]).sum(1, keepdim=True)
         jy_j = (ui * dw[..., k:]).sum(1, keepdim=True)
-        return torch.cat((ui, jy_i, -ui, jy_j, r), dim=1)
+        return torch.cat((ui, jy_i, -ui, -jy_j, r), dim=1)
 
 
 class BearingFactor(Factor):

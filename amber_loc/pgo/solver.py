@@ -4,13 +4,15 @@ Problem ``b`` has poses :math:`x_b \in \mathbb{R}^{M \times 4}` and cost
 :math:`F_b(x) = \tfrac12 \sum_{\text{factors}} \sum_k w_k\,\rho(\|r_k(x)\|^2)`
 (:mod:`amber_loc.pgo.factors`, :mod:`amber_loc.pgo.losses`). Each iteration:
 
-1. Linearize every factor: whitened rows scaled by the IRLS weight :math:`\sqrt{w_k\rho'_k}`
-   are scattered into one dense Jacobian :math:`\tilde J` (B, R, 4M+2) whose columns are the 4M
-   pose variables, one *trash* column (receives the Jacobians of fixed poses and of the world
-   frame, then dropped) and the residual :math:`\tilde r`. One batched product
-   :math:`[\tilde J\ \tilde r]^T[\tilde J\ \tilde r]` gives :math:`H = \tilde J^T\tilde J`,
-   :math:`g = \tilde J^T \tilde r` and :math:`\tilde r^T \tilde r`. Fixed poses have zero rows and
-   columns in :math:`H`; an identity block is added there, so their step is 0.
+1. Linearize every factor (:meth:`~amber_loc.pgo.factors.Factor.packed`); rows are whitened
+   and scaled by the IRLS weight :math:`\sqrt{w_k\rho'_k}`. Rows touching two free poses are
+   scattered into a dense transposed Jacobian :math:`[\tilde J\ \tilde r]^T` (B, 4M + 2, R2)
+   whose extra columns are a *trash* column (Jacobians w.r.t. fixed poses and the world frame,
+   dropped) and the residual; one batched product gives their :math:`H = \tilde J^T\tilde J`,
+   :math:`g = \tilde J^T \tilde r` and :math:`\tilde r^T \tilde r`. Rows touching one free pose
+   (priors, extrinsics, tag-anchor ranges, ranges to fixed robots) only add 4x4 diagonal blocks,
+   summed per pose by a one-hot product. Fixed poses have zero rows and columns in :math:`H`;
+   an identity block is added there, so their step is 0.
 2. Damped system (Marquardt scaling with a floor): :math:`(H + \lambda\,\mathrm{diag}(\max(
    \mathrm{diag}\,H, d_{\min})))\,\delta = -g`, solved by batched Cholesky. If a factorization
    fails (not positive definite in floating point) :math:`\lambda` of that problem is raised
@@ -30,12 +32,20 @@ Problem ``b`` has poses :math:`x_b \in \mathbb{R}^{M \times 4}` and cost
    :math:`\|g\|_\infty \le` ``grad_tol``, or it has no free pose; tolerances are floored at a
    few machine epsilons of the dtype. A problem whose :math:`\lambda` reaches ``max_lambda``
    stops, unconverged. Converged and stopped problems are frozen; the loop ends when none is
-   active or after ``max_iterations``.
+   active or after ``max_iterations``. This per-problem bookkeeping runs on small host (NumPy)
+   arrays, which is cheaper than a dozen more torch ops per iteration; in float32 the floors
+   (about 5e-7) usually end a converged problem through the step test.
 
 Covariance: the marginal covariance of each free pose is the 4x4 diagonal block of
 :math:`H^{-1}` (the full inverse of the undamped Gauss-Newton Hessian at the returned poses,
 restricted to free poses; not the inverse of the diagonal block, which would ignore the
 coupling). Fixed poses get zeros; problems whose :math:`H` is singular get NaN blocks.
+
+Performance: per iteration one linearization (about 50 torch kernels for priors plus ranges,
+one batched product), one batched Cholesky factorization and solve, and NumPy bookkeeping;
+nothing loops over robots or factors' rows in Python. The arithmetic is tiny, so run it with
+``torch.set_num_threads(1)`` on small or shared machines: intra-op threads only add
+synchronization (on a loaded 2-core box, 2 threads made a 16-robot solve 5-15x slower).
 
 Gradients: with ``differentiable=True`` the iterations run under autograd and stay in the graph
 (unrolled), so a loss on the result differentiates w.r.t. the factors' measurements, means,
@@ -188,6 +198,8 @@ def _order_rows(f: Factor, is_pair: Tensor) -> tuple[Factor, int]:
 def _split(t: Tensor, d: int, k: int, k2: int) -> tuple[Tensor, Tensor]:
     """Split packed columns (B, C, d * K) into the pair part (B, C, d * k2) and the single part
     (B, C, d * (K - k2)), each component-major."""
+    if k2 == 0 or k2 == k:
+        return (t, t[..., :0]) if k2 else (t[..., :0], t)
     if d == 1:
         return t[..., :k2], t[..., k2:]
     v = t.reshape(t.shape[0], t.shape[1], d, k)
@@ -218,8 +230,10 @@ class _System:
         for f in factors:
             a, d = f.arity, f.dim
             free = self._free_slots(f, fixed_ext)
-            f, k2 = _order_rows(f, free.all(-1) if a == 2 else torch.zeros_like(free[..., 0]))
-            free = self._free_slots(f, fixed_ext)
+            ordered, k2 = _order_rows(f, free.all(-1) if a == 2 else
+                                      torch.zeros_like(free[..., 0]))
+            if ordered is not f:
+                f, free = ordered, self._free_slots(ordered, fixed_ext)
             k = f.num_rows
             k1 = k - k2
             idx = torch.where(f.indices < 0, m, f.indices)  # (B, K, A)
@@ -356,7 +370,11 @@ def _check_inputs(x0: Tensor, fixed: Tensor | None, factors: Sequence[Factor],
 
 
 def _np(t: Tensor) -> np.ndarray:
-    return t.detach().cpu().numpy().astype(np.float64, copy=False)
+    """Host float64 view/copy of a small bookkeeping tensor."""
+    t = t.detach()
+    if t.device.type != "cpu":
+        t = t.cpu()
+    return t.numpy().astype(np.float64, copy=False)
 
 
 def _damped_step(lin: _Linearization, lam: np.ndarray, options: LMOptions

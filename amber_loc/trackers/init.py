@@ -88,12 +88,81 @@ def init_relative_poses(frame: MeasurementFrame, ref: int) -> np.ndarray:
     xy = v[:, top] * np.sqrt(np.maximum(w[top], 0.0))
     xy -= xy[ref]
     poses = np.column_stack([xy, np.zeros(n), np.zeros(n)])
-    return resolve_rotation(poses, frame, ref, strict=False, cos_match=0.98)
+    if frame.bearings.valid[ref].any():
+        poses = resolve_rotation(poses, frame, ref, strict=False, cos_match=0.98)
+    else:
+        poses = _rotation_from_ref_tags(poses, frame, ref)
+    return _yaws_from_ref_tags(poses, frame, ref)
 
 
-def _transform_about_ref(poses: np.ndarray, ang: float, flip: bool) -> np.ndarray:
-    """Reflect (y -> -y, yaw -> -yaw) and rotate by ``ang`` about the origin (the reference):
-    all inter-robot distances are unchanged."""
+def _ref_tag_ranges(frame: MeasurementFrame, ref: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, T) mean range from each robot's tags to each reference tag; (N, T) counts."""
+    lay, r = frame.layout, frame.ranges
+    owner, slot = lay.sensor_owner, lay.sensor_slot
+    ok = r.valid & np.isfinite(r.value) & (r.tx < lay.num_sensors) & (r.rx < lay.num_sensors)
+    tx, rx, val = r.tx[ok], r.rx[ok], r.value[ok]
+    total = np.zeros((lay.num_robots, lay.tags_per_robot))
+    count = np.zeros_like(total)
+    for a, b in ((tx, rx), (rx, tx)):
+        sel = (owner[b] == ref) & (owner[a] >= 0) & (owner[a] != ref)
+        np.add.at(total, (owner[a[sel]], slot[b[sel]]), val[sel])
+        np.add.at(count, (owner[a[sel]], slot[b[sel]]), 1)
+    return total / np.maximum(count, 1), count
+
+
+def _rotation_from_ref_tags(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:
+    """Rotation/reflection about a multi-tag reference that best fits the ranges from its
+    tags (the tag baseline makes directions weakly observable without bearings)."""
+    off = frame.layout.tag_offsets
+    if off.shape[0] < 3:
+        return poses
+    mean, count = _ref_tag_ranges(frame, ref)
+    best, best_cost = poses, np.inf
+    for flip in (False, True):
+        for ang in np.linspace(-np.pi, np.pi, 120, endpoint=False):
+            cand = _transform_about_ref(poses, float(ang), flip, ref)
+            d = np.linalg.norm(cand[:, None, :2] - off[None, :, :2], axis=-1)
+            cost = float((count * (d - mean) ** 2).sum())
+            if cost < best_cost:
+                best, best_cost = cand, cost
+    return best
+
+
+def _yaws_from_ref_tags(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:
+    """For multi-tag robots: the heading (grid of 72) that best fits their tag-tag ranges to
+    the reference's tags, positions kept."""
+    lay, r = frame.layout, frame.ranges
+    off = lay.tag_offsets
+    if off.shape[0] < 2 or np.ptp(off[:, :2], axis=0).max() < 1e-3:
+        return poses
+    owner, slot = lay.sensor_owner, lay.sensor_slot
+    ok = r.valid & np.isfinite(r.value) & (r.tx < lay.num_sensors) & (r.rx < lay.num_sensors)
+    tx, rx, val = r.tx[ok], r.rx[ok], r.value[ok]
+    out = poses.copy()
+    grid = np.linspace(-np.pi, np.pi, 72, endpoint=False)
+    for j in range(lay.num_robots):
+        if j == ref:
+            continue
+        a_j = (owner[tx] == j) & (owner[rx] == ref)
+        b_j = (owner[rx] == j) & (owner[tx] == ref)
+        if a_j.sum() + b_j.sum() < 2:
+            continue
+        mine = np.concatenate([slot[tx[a_j]], slot[rx[b_j]]])
+        theirs = np.concatenate([slot[rx[a_j]], slot[tx[b_j]]])
+        meas = np.concatenate([val[a_j], val[b_j]])
+        c, s = np.cos(grid)[:, None], np.sin(grid)[:, None]
+        px = poses[j, 0] + c * off[mine, 0] - s * off[mine, 1] - off[theirs, 0]
+        py = poses[j, 1] + s * off[mine, 0] + c * off[mine, 1] - off[theirs, 1]
+        pz = poses[j, 2] + off[mine, 2] - off[theirs, 2]
+        cost = ((np.sqrt(px ** 2 + py ** 2 + pz ** 2) - meas) ** 2).sum(1)
+        out[j, 3] = grid[int(cost.argmin())]
+    return out
+
+
+def _transform_about_ref(poses: np.ndarray, ang: float, flip: bool,
+                         ref: int | None = None) -> np.ndarray:
+    """Reflect (y -> -y, yaw -> -yaw) and rotate by ``ang`` about the origin (the reference)
+    every robot but the reference, which stays the identity: inter-robot distances are kept."""
     out = poses.copy()
     if flip:
         out[:, 1], out[:, 3] = -out[:, 1], -out[:, 3]
@@ -101,32 +170,38 @@ def _transform_about_ref(poses: np.ndarray, ang: float, flip: bool) -> np.ndarra
     x, y = out[:, 0].copy(), out[:, 1].copy()
     out[:, 0], out[:, 1] = c * x - s * y, s * x + c * y
     out[:, 3] = (out[:, 3] + ang + np.pi) % (2 * np.pi) - np.pi
+    if ref is not None:
+        out[ref] = poses[ref]
     return out
 
 
 def resolve_rotation(poses: np.ndarray, frame: MeasurementFrame, ref: int,
                      strict: bool = True, cos_match: float = 0.995) -> np.ndarray:
     """Pick the rotation/reflection about the reference that best explains the reference's own
-    bearings (number of its detections within ``cos_match`` of a predicted direction to some
-    robot). Rotations and reflections about the reference preserve every range, so a local
-    optimizer cannot jump between them. With ``strict`` the estimate changes only when a
-    candidate explains strictly more detections (and at least two)."""
-    total = int(frame.bearings.valid[ref].sum())
-    if total == 0:
+    bearings (number of its detections within ``acos(cos_match)`` in azimuth of some robot).
+    Rotations and reflections about the reference preserve every range, so a local optimizer
+    cannot jump between them. With ``strict`` the estimate changes only when a candidate
+    explains strictly more detections (and at least two). All candidates (240) at once."""
+    b = frame.bearings
+    vec = b.vectors[ref][b.valid[ref]]
+    if vec.shape[0] == 0:
         return poses
-    current = bearing_matches(poses, frame, cos_match, [ref])
-    if strict and current == total:
+    tol = float(np.arccos(np.clip(cos_match, -1.0, 1.0)))
+    det = np.arctan2(vec[:, 1], vec[:, 0])  # (D,)
+    others = np.delete(np.arange(poses.shape[0]), ref)
+    az = np.arctan2(poses[others, 1], poses[others, 0])  # (N-1,)
+    angles = np.linspace(-np.pi, np.pi, 120, endpoint=False)
+    flips = np.array([1.0, -1.0])
+    pred = flips[:, None, None] * az[None, None, :] + angles[None, :, None]  # (2, A, N-1)
+    err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
+    score = (np.abs(err).min(-1) <= tol).sum(-1)  # (2, A)
+    current = int((np.abs(np.angle(np.exp(1j * (det[:, None] - az[None, :])))).min(-1)
+                   <= tol).sum())
+    f, k = np.unravel_index(int(score.argmax()), score.shape)
+    best = int(score[f, k])
+    if strict and (current == det.size or best <= current or best < 2):
         return poses
-    best, best_score = poses, current if strict else -1
-    for flip in (False, True):
-        for ang in np.linspace(-np.pi, np.pi, 120, endpoint=False):
-            cand = _transform_about_ref(poses, float(ang), flip)
-            score = bearing_matches(cand, frame, cos_match, [ref])
-            if score > best_score:
-                best, best_score = cand, score
-    if strict and best_score < 2:
-        return poses
-    return best
+    return _transform_about_ref(poses, float(angles[k]), bool(f == 1), ref)
 
 
 def bearing_matches(poses: np.ndarray, frame: MeasurementFrame, cos_match: float,

@@ -12,8 +12,10 @@ solved in ONE batched Levenberg-Marquardt call):
 3. the unified problem (:func:`~amber_loc.problem.build_problem`) turned into factors: a pose
    prior per base robot, a robust (Huber) range factor per range, a bearing factor per associated
    detection; the reference robot is an extra pose held fixed at the identity;
-   Before that, a robot-frame view checks whether a rotation/reflection about its reference
-   explains the reference's own bearings clearly better (ranges cannot tell those apart);
+   With ``resolve=True`` a single-tag robot-frame view first checks whether a rotation or
+   reflection about its reference explains the reference's own bearings clearly better (ranges
+   cannot tell those apart); off by default: on the lab scenes it switched more often to a wrong
+   candidate than to the right one (measured: lab-los 4.65 m with it, 2.26 m without);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
    whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
 """
@@ -71,6 +73,7 @@ class PGOOptions:
     init_sigma: tuple[float, float] = (2.0, 3.14)
     divergence_cost: float = 50.0
     reinit_gap: float = 2.5
+    resolve: bool = False
 
     def __post_init__(self) -> None:
         if self.association not in ("nearest", "truth", "none"):
@@ -199,9 +202,15 @@ class PGOTracker:
                 self.poses[v], self.cov[v] = propagate(self.poses[v], self.cov[v], frame, dt,
                                                        int(ref), o.q_vel, o.q_yaw, o.q_walk,
                                                        o.q_walk_yaw)
-            if ref != REF_MAP and self.alive[v]:
+            if ref != REF_MAP and self.alive[v] and self._single_tag(frame) and self.opt.resolve:
                 self.poses[v] = resolve_rotation(self.poses[v], frame, int(ref))
             self._vote_uncertain_yaws(frame, v, int(ref))
+
+    @staticmethod
+    def _single_tag(frame: MeasurementFrame) -> bool:
+        """Ranges leave the rotation about the reference free (tags without planar spread)."""
+        off = frame.layout.tag_offsets
+        return off.shape[0] < 2 or float(np.ptp(off[:, :2], axis=0).max()) < 1e-3
 
     def _vote_uncertain_yaws(self, frame: MeasurementFrame, v: int, ref: int) -> None:
         """Headings still unknown (variance above 0.25 rad^2) from the robots' own bearings."""

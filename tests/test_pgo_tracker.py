@@ -1,0 +1,119 @@
+"""The PGO tracker and the evaluation suite on tiny scenes."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from amber.cli import main as cli_main
+from amber_loc.evaluate import frame_errors, run_tracker
+from amber_loc.problem import REF_MAP
+from amber_loc.suite import calibrate, run_suite, scene_case
+from amber_loc.trackers import PGOOptions, PGOTracker, associate_nearest
+from amber_loc.trackers.init import init_relative_poses, resolve_rotation
+from helpers_sim import perturb_frame, record
+
+
+@pytest.fixture(scope="module")
+def field_seq():
+    return record("open_field", steps=80, num_robots=3, world={"obstacles": []})
+
+
+@pytest.fixture(scope="module")
+def lab_seq():
+    return record("cluttered_lab", steps=60, tags_per_robot=3)
+
+
+def test_map_frame_pgo_tracks_with_calibrated_bias(field_seq):
+    cal = calibrate(field_seq)
+    assert cal.bias == pytest.approx(0.15, abs=0.05)
+    errs = frame_errors(run_tracker(PGOTracker(PGOOptions(bias=cal.bias)), field_seq), field_seq)
+    assert errs.rmse < 0.35 and errs.valid_fraction > 0.9
+    est = PGOTracker().update(field_seq.frame(0))
+    assert est.refs.tolist() == [REF_MAP]
+
+
+def test_decentralized_views_are_batched_and_accurate(lab_seq):
+    tracker = PGOTracker(PGOOptions(bias=calibrate(lab_seq).bias, association="truth"))
+    ests = run_tracker(tracker, lab_seq)
+    assert ests[0].refs.tolist() == list(range(lab_seq.num_robots))
+    for e in ests[:5]:  # each view holds its own reference at the identity
+        np.testing.assert_allclose(e.poses[np.arange(5), np.arange(5)], 0.0, atol=1e-9)
+    errs = frame_errors(ests, lab_seq).per_frame_rmse
+    # 3 tags per robot: yaw observable; the multi-tag initialization is coarse and improves
+    assert errs[:5].mean() < 2.0 and errs[30:].mean() < 1.0
+    assert errs[-10:].mean() < 0.7 * errs[:5].mean()  # it converges from the coarse start
+
+
+def test_nearest_association_recovers_the_truth_from_good_poses(lab_seq):
+    f, g = lab_seq.frame(10), lab_seq.truth(10)
+    world = np.column_stack([g.position, g.yaw])
+    assoc = associate_nearest(f, world, 0.99)
+    true = g.bearing_robot
+    matched = assoc >= 0
+    assert matched.sum() >= 0.8 * (true >= 0).sum()
+    assert np.mean(assoc[matched] == true[matched]) > 0.95
+    assert np.all(assoc[~f.bearings.valid] == -2)
+
+
+def test_rotation_and_reflection_about_the_reference_are_resolved(lab_seq):
+    f, g = lab_seq.frame(5), lab_seq.truth(5)
+    world = np.column_stack([g.position, g.yaw])
+    from amber_loc.problem import to_reference
+    ref = int(np.argmax(f.bearings.valid.sum(1)))
+    truth = to_reference(world, world[ref])
+    wrong = truth.copy()
+    wrong[:, 1] *= -1.0  # reflected: every range unchanged
+    wrong[:, 3] *= -1.0
+    from amber_loc.trackers.init import bearing_matches
+    n_det = int(f.bearings.valid[ref].sum())
+    assert n_det >= 2 and bearing_matches(wrong, f, 0.995, [ref]) < n_det
+    fixed = resolve_rotation(wrong, f, ref, strict=False)
+    # explains as many detections as the truth does (clutter explains none)
+    assert bearing_matches(fixed, f, 0.995, [ref]) >= bearing_matches(truth, f, 0.995, [ref])
+
+    def dists(p):
+        return np.linalg.norm(p[:, None, :2] - p[None, :, :2], axis=-1)
+    np.testing.assert_allclose(dists(fixed), dists(truth), atol=1e-9)  # a rigid move only
+    init = init_relative_poses(f, ref)
+    assert init.shape == (5, 4) and np.allclose(init[ref], 0.0)
+
+
+def test_bad_options_raise():
+    with pytest.raises(ValueError, match="association"):
+        PGOOptions(association="magic")
+    with pytest.raises(ValueError, match="range_sigma"):
+        PGOOptions(range_sigma=-1.0)
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_no_nan_ever_leaves_the_pgo_tracker(field_seq, seed):
+    rng = np.random.default_rng(seed)
+    tracker = PGOTracker()
+    for t in range(6):
+        f = perturb_frame(field_seq.frame(t), rng)
+        if t == 3:  # a robot without any measurement
+            owner = f.layout.sensor_owner
+            keep = f.ranges.valid & (owner[np.minimum(f.ranges.tx, owner.size - 1)] != 0)
+            f = replace(f, ranges=replace(f.ranges, valid=keep))
+        est = tracker.update(f)
+        assert np.isfinite(est.poses).all() and np.isfinite(est.cov).all()
+
+
+def test_suite_rows_and_cli_eval(tmp_path):
+    case = scene_case("square", frames=30)
+    rows = run_suite([case], ["oracle", "ekf", "pgo"], plot_dir=tmp_path, log=lambda s: None)
+    by = {r["method"]: r for r in rows}
+    assert by["oracle"]["rmse_m"] < 1e-9 and by["ekf"]["crlb_m"] > 0
+    assert by["pgo"]["rmse_m"] > by["oracle"]["rmse_m"]
+    assert (tmp_path / "square_trajectory.png").exists()
+    out = tmp_path / "ev.json"
+    assert cli_main(["eval", "--scenarios", "square", "--methods", "oracle,pgo",
+                     "--max-frames", "20", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["results"]
+    assert {"scene", "method", "rmse_m", "crlb_m", "frames"} <= set(res[0])
+    assert cli_main(["eval", "--scenarios", "square", "--methods", "bogus"]) == 2
