@@ -16,7 +16,8 @@ frame whose joint NIS is implausible. A robot that loses all anchors for ``reini
 seconds re-initializes by multilateration.
 
 Multilateration: each tag position by linear least squares from its anchor ranges (z fixed at
-``ground_z`` when the anchors are coplanar, where z is unobservable), made robust by trying
+``ground_z`` when the anchors lie near one plane of any orientation, which mirrors the solution
+through it), made robust by trying
 subsets and keeping the solution with most inliers (within ``inlier_m``), then the pose from the
 tag positions (2-D Kabsch for yaw when the robot has two or more tags, else yaw unknown). A robot
 whose ranges are all gated out (or absent) for ``reinit_after`` seconds is re-initialized: the
@@ -33,7 +34,8 @@ from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from .base import UNKNOWN_VAR, Estimate, map_view
 
-__all__ = ["EKFTracker", "EKFOptions", "multilaterate", "robust_multilaterate"]
+__all__ = ["EKFTracker", "EKFOptions", "multilaterate", "robust_multilaterate",
+           "anchors_coplanar"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,15 @@ class EKFOptions:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ValueError(f"EKFOptions.{name}={value!r} must be a positive number")
+
+
+def anchors_coplanar(anchors: np.ndarray, tol: float = 0.1) -> bool:
+    """The anchors lie near one plane (any orientation: e.g. two walls' rows at two heights),
+    which leaves a mirror ambiguity for 3-D multilateration. RMS distance to the best plane."""
+    if anchors.shape[0] < 4:
+        return True
+    sv = np.linalg.svd(anchors - anchors.mean(0), compute_uv=False)
+    return bool(sv[-1] / np.sqrt(anchors.shape[0]) < tol)
 
 
 def multilaterate(anchors: np.ndarray, ranges: np.ndarray,
@@ -183,7 +194,7 @@ class EKFTracker:
     def _init(self, frame: MeasurementFrame, i: int, rows) -> None:
         offsets, anchors, ranges, tags = rows
         lay = frame.layout
-        coplanar = np.ptp(lay.anchor_positions[:, 2]) < 0.2
+        coplanar = anchors_coplanar(lay.anchor_positions)
         pts, used = [], []
         for k in np.unique(tags):
             sel = tags == k

@@ -18,7 +18,7 @@ import numpy as np
 from amber_env.measurements import MeasurementFrame
 
 from ..problem import REF_MAP
-from .ekf import _pose_from_tags, robust_multilaterate
+from .ekf import _pose_from_tags, anchors_coplanar, robust_multilaterate
 
 __all__ = ["init_map_poses", "init_relative_poses", "propagate", "pair_ranges",
            "resolve_rotation", "bearing_matches", "vote_yaws"]
@@ -31,7 +31,7 @@ def init_map_poses(frame: MeasurementFrame, rng: np.random.Generator, ground_z: 
     n = lay.num_robots
     owner, slot = lay.sensor_owner, lay.sensor_slot
     ok = r.valid & np.isfinite(r.value) & (r.rx < lay.num_anchors) & (r.tx < lay.num_sensors)
-    coplanar = np.ptp(lay.anchor_positions[:, 2]) < 0.2 if lay.num_anchors else True
+    coplanar = anchors_coplanar(lay.anchor_positions) if lay.num_anchors else True
     poses, found = np.zeros((n, 4)), np.zeros(n, bool)
     for i in range(n):
         mine = ok & (owner[np.minimum(r.tx, lay.num_sensors - 1)] == i)
