@@ -8,7 +8,8 @@ estimate one global range bias (median range error there), the standard calibrat
 deployment. Scores are on the test part only; the Cramer-Rao bound is reported beside every
 simulated result.
 
-Methods: ``oracle`` (ground truth), ``ekf`` (anchor tasks only), ``pgo`` (nearest-neighbour
+Methods: ``oracle`` (ground truth), ``ekf`` (per-robot map-frame EKF with anchors, the
+relative information-form EKF without), ``pgo`` (nearest-neighbour
 bearing association), ``pgo-truth`` (PGO with the ground-truth association: an upper bound for
 the association step).
 """
@@ -50,14 +51,10 @@ def calibrate(seq: Sequence) -> Calibration:
     return Calibration(float(np.median((a["range_value"] - a["gt_range_true"])[ok])))
 
 
-def _applicable_ekf(seq: Sequence) -> bool:
-    return seq.layout.num_anchors > 0
-
-
 MethodFactory = Callable[[Calibration], Tracker]
 METHODS: dict[str, tuple[MethodFactory, Callable[[Sequence], bool]]] = {
     "oracle": (lambda c: OracleTracker(), lambda s: True),
-    "ekf": (lambda c: EKFTracker(EKFOptions(bias=c.bias)), _applicable_ekf),
+    "ekf": (lambda c: EKFTracker(EKFOptions(bias=c.bias)), lambda s: True),
     "pgo": (lambda c: PGOTracker(PGOOptions(bias=c.bias)), lambda s: True),
     "pgo-truth": (lambda c: PGOTracker(PGOOptions(bias=c.bias, association="truth")),
                   lambda s: s.arrays["bearing_valid"].any()),
@@ -75,7 +72,9 @@ def scene_case(name: str, frames: int | None = None) -> EvalCase:
     """Simulate a test scene's two trajectories (``frames`` caps the test length)."""
     from .data.scenes import load_scene, simulate
     scene = load_scene(name)
-    return EvalCase(name, simulate(scene, "finetune"), simulate(scene, "test", frames=frames))
+    test_frames = scene.split("test").frames
+    cap = test_frames if frames is None else min(frames, test_frames)
+    return EvalCase(name, simulate(scene, "finetune"), simulate(scene, "test", frames=cap))
 
 
 def real_cases(spec: str, max_frames: int | None = None,

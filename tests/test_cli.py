@@ -51,3 +51,16 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     _load("scripted_formation").main(robots=3, steps=5, out=str(tmp_path / "f.gif"))
     for n in names:
         assert hasattr(_load(n), "main"), n
+
+
+def test_data_generate_and_bench_pgo_commands(tmp_path):
+    assert cli_main(["data", "generate", "--config", str(ROOT / "configs/data/tiny.yaml"),
+                     "--out", str(tmp_path / "c"), "--workers", "1"]) == 0
+    manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
+    assert len(manifest["shards"]) == 6
+    out = tmp_path / "pgo.json"
+    assert cli_main(["bench", "pgo", "--robots", "4", "--batches", "1,2", "--iterations", "2",
+                     "--repeats", "1", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["results"]
+    assert {r["solver"] for r in rows} == {"amber", "scipy"}
+    assert all(r["ms_per_problem"] > 0 for r in rows)

@@ -14,6 +14,7 @@ from amber_loc.problem import REF_MAP
 from amber_loc.suite import calibrate, run_suite, scene_case
 from amber_loc.trackers import PGOOptions, PGOTracker, associate_nearest
 from amber_loc.trackers.init import init_relative_poses, resolve_rotation
+
 from helpers_sim import perturb_frame, record
 
 

@@ -72,9 +72,12 @@ def test_ekf_gates_outliers():
     assert gated.rmse < 0.5 * ungated.rmse
 
 
-def test_ekf_needs_anchors(lab_seq):
-    with pytest.raises(ValueError, match="anchors"):
-        EKFTracker().update(lab_seq.frame(0))
+def test_ekf_without_anchors_runs_the_relative_filter_in_every_view(lab_seq):
+    ests = run_tracker(EKFTracker(EKFOptions(bias=0.15)), lab_seq)
+    assert ests[0].refs.tolist() == list(range(lab_seq.num_robots))
+    assert all(np.isfinite(e.poses).all() and np.isfinite(e.cov).all() for e in ests)
+    errs = frame_errors(ests, lab_seq)
+    assert errs.valid_fraction > 0.9 and errs.rmse < 3.0  # arena 10 m: far from random
 
 
 def test_robot_without_measurements_is_invalid_with_inflated_covariance(field_seq):

@@ -112,13 +112,19 @@ def robust_multilaterate(anchors: np.ndarray, ranges: np.ndarray, fixed_z: float
 
 
 class EKFTracker:
-    """Map-frame EKF per robot on tag-anchor ranges (needs anchors)."""
+    """Map-frame EKF per robot on tag-anchor ranges; without anchors, the relative EKF of
+    :func:`relative_ekf` (every robot's view, one joint information-form update per frame)."""
 
     name = "ekf"
 
     def __init__(self, options: EKFOptions | None = None) -> None:
         self.opt = options or EKFOptions()
         self.reset()
+
+    def _relative(self):
+        if self._rel is None:
+            self._rel = relative_ekf(self.opt)
+        return self._rel
 
     def reset(self) -> None:
         self.s = np.zeros((0, 4))
@@ -127,13 +133,13 @@ class EKFTracker:
         self.last_fix = np.zeros(0)
         self.t_prev: float | None = None
         self._rng = np.random.default_rng(0)  # subset choice in robust multilateration
+        self._rel = None
 
     # ---- one frame -------------------------------------------------------------------------
     def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
         lay = frame.layout
         if lay.num_anchors == 0:
-            raise ValueError("EKFTracker needs anchors (map-frame multilateration); this "
-                             "layout has none: use the PGO tracker for relative localization")
+            return self._relative().update(frame, truth)
         n = lay.num_robots
         if self.s.shape[0] != n:
             self.s, self.P = np.zeros((n, 4)), np.tile(UNKNOWN_VAR * np.eye(4), (n, 1, 1))
@@ -236,6 +242,22 @@ class EKFTracker:
         self.s[i] = s_new
         self.P[i] = IKH @ P @ IKH.T + sig2 * K @ K.T  # Joseph form
         return int((~keep).sum())
+
+
+def relative_ekf(opt: EKFOptions):
+    """The EKF for anchor-free layouts, in every robot's frame: prediction by odometry with
+    Jacobian covariance propagation, then ONE Gauss-Newton step of the frame's measurement
+    factors from the prior mean with the prior as information — exactly the information-form
+    Kalman update (x+ = x- + (P^-1 + H^T R^-1 H)^-1 H^T R^-1 (z - h(x-)), P+ = (P^-1 + H^T R^-1
+    H)^-1) — with chi-square-like innovation gating (``sqrt(gate)`` predicted sigmas), no robust
+    loss, and nearest-neighbour bearing association. Cross-covariances between robots are kept
+    within a frame's update but not across frames (per-robot marginal blocks are stored)."""
+    from .pgo import PGOOptions, PGOTracker
+    return PGOTracker(PGOOptions(range_sigma=opt.range_sigma, bias=opt.bias, iterations=1,
+                                 method="gauss_newton", robust=False,
+                                 gate_sigma=float(np.sqrt(opt.gate)), q_vel=opt.q_odom_vel,
+                                 q_yaw=opt.q_odom_yaw, q_walk=opt.q_walk,
+                                 q_walk_yaw=opt.q_walk_yaw))
 
 
 def _pose_from_tags(world_tags: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

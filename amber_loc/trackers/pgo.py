@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from amber_env.geometry import body_to_world
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from ..pgo import BearingFactor, LMOptions, PosePrior, RangeFactor, RobustLoss, solve_pgo
@@ -74,8 +75,15 @@ class PGOOptions:
     divergence_cost: float = 50.0
     reinit_gap: float = 2.5
     resolve: bool = False
+    method: str = "lm"
+    robust: bool = True
+    gate_sigma: float | None = None
 
     def __post_init__(self) -> None:
+        if self.method not in ("lm", "gauss_newton"):
+            raise ValueError(f"PGOOptions.method={self.method!r}; allowed 'lm', 'gauss_newton'")
+        if self.gate_sigma is not None and not self.gate_sigma > 0:
+            raise ValueError(f"PGOOptions.gate_sigma={self.gate_sigma!r} must be > 0 or None")
         if self.association not in ("nearest", "truth", "none"):
             raise ValueError(f"PGOOptions.association={self.association!r}; allowed "
                              f"'nearest', 'truth', 'none'")
@@ -131,7 +139,7 @@ def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64):
     idx = torch.as_tensor(np.broadcast_to(np.arange(b), (p, b)).copy())
     factors = [PosePrior(idx, t(batch.prior), sqrt_info=t(sqrt_info),
                          mask=torch.as_tensor(batch.base_mask))]
-    huber = RobustLoss("huber", opt.huber_scale)
+    huber = RobustLoss("huber", opt.huber_scale) if opt.robust else None
     factors.append(RangeFactor(torch.as_tensor(batch.range_i), torch.as_tensor(batch.range_j),
                                t(batch.range_value - opt.bias), t(batch.range_sigma),
                                a=t(batch.range_a), b=t(batch.range_b),
@@ -186,12 +194,31 @@ class PGOTracker:
         problems, assoc_used = [], self.opt.association
         for v, ref in enumerate(refs):
             assoc = self._association(frame, v, truth)
+            values = None if self.opt.gate_sigma is None else self._gated(frame, v)
             problems.append(build_problem(frame, ref=int(ref), association=assoc,
                                           prior=self.poses[v], prior_cov=self.cov[v],
                                           ref_pose=None if ref == REF_MAP else np.zeros(4),
-                                          range_sigma=self.opt.range_sigma))
+                                          range_sigma=self.opt.range_sigma,
+                                          range_value=values))
         res = self._solve(problems)
         return Estimate(frame.time, refs.copy(), *res, {"association": assoc_used})
+
+    def _gated(self, frame: MeasurementFrame, v: int) -> np.ndarray:
+        """Range values with innovations beyond ``gate_sigma`` predicted sigmas set to NaN
+        (dropped): the EKF's outlier gate against the propagated prior."""
+        lay, r = frame.layout, frame.ranges
+        tags = body_to_world(self.poses[v][:, :3], self.poses[v][:, 3], lay.tag_offsets)
+        pos = np.concatenate([lay.anchor_positions, tags.reshape(-1, 3)])
+        var = np.concatenate([np.zeros(lay.num_anchors),
+                              np.repeat(np.trace(self.cov[v][:, :3, :3], axis1=1, axis2=2),
+                                        lay.tags_per_robot)])
+        ok = (r.tx < lay.num_sensors) & (r.rx < lay.num_sensors)
+        tx, rx = np.where(ok, r.tx, 0), np.where(ok, r.rx, 0)
+        pred = np.linalg.norm(pos[tx] - pos[rx], axis=1)
+        sigma = np.sqrt(self.opt.range_sigma ** 2 + var[tx] + var[rx])
+        assert self.opt.gate_sigma is not None
+        bad = np.abs(r.value - self.opt.bias - pred) > self.opt.gate_sigma * sigma
+        return np.where(bad & ok, np.nan, r.value)
 
     def _predict(self, frame: MeasurementFrame, dt: float) -> None:
         o = self.opt
@@ -255,7 +282,8 @@ class PGOTracker:
         batch = batch_problems(problems)
         x0, factors, fixed = batch_factors(batch, self.opt)
         with single_thread():  # tiny dense systems: threading only adds contention
-            out = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=self.opt.iterations))
+            out = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=self.opt.iterations,
+                                                          method=self.opt.method))  # type: ignore[arg-type]
         x = out.x.numpy()
         cov = out.covariance.numpy()
         rows = batch.base_mask.sum(1) * 4 + batch.range_mask.sum(1) + 3 * batch.bearing_mask.sum(1)
