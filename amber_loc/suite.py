@@ -57,7 +57,7 @@ METHODS: dict[str, tuple[MethodFactory, Callable[[Sequence], bool]]] = {
     "ekf": (lambda c: EKFTracker(EKFOptions(bias=c.bias)), lambda s: True),
     "pgo": (lambda c: PGOTracker(PGOOptions(bias=c.bias)), lambda s: True),
     "pgo-truth": (lambda c: PGOTracker(PGOOptions(bias=c.bias, association="truth")),
-                  lambda s: s.arrays["bearing_valid"].any()),
+                  lambda s: bool(s.arrays["bearing_valid"].any())),
 }
 
 

@@ -27,6 +27,7 @@ filter cannot lock onto a wrong fix.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -119,9 +120,10 @@ class EKFTracker:
 
     def __init__(self, options: EKFOptions | None = None) -> None:
         self.opt = options or EKFOptions()
+        self._rel: Any = None  # the relative filter, built on the first anchor-free frame
         self.reset()
 
-    def _relative(self):
+    def _relative(self) -> Any:
         if self._rel is None:
             self._rel = relative_ekf(self.opt)
         return self._rel

@@ -32,7 +32,15 @@ import torch
 from amber_env.geometry import body_to_world
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
-from ..pgo import BearingFactor, LMOptions, PosePrior, RangeFactor, RobustLoss, solve_pgo
+from ..pgo import (
+    BearingFactor,
+    Factor,
+    LMOptions,
+    PosePrior,
+    RangeFactor,
+    RobustLoss,
+    solve_pgo,
+)
 from ..problem import REF_MAP, ProblemBatch, batch_problems, build_problem
 from .base import UNKNOWN_VAR, Estimate, sanitize
 from .init import (
@@ -137,8 +145,8 @@ def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64):
     cov = batch.prior_cov + np.eye(4) * 1e-9
     sqrt_info = np.linalg.cholesky(np.linalg.inv(cov)).swapaxes(-1, -2)
     idx = torch.as_tensor(np.broadcast_to(np.arange(b), (p, b)).copy())
-    factors = [PosePrior(idx, t(batch.prior), sqrt_info=t(sqrt_info),
-                         mask=torch.as_tensor(batch.base_mask))]
+    factors: list[Factor] = [PosePrior(idx, t(batch.prior), sqrt_info=t(sqrt_info),
+                                       mask=torch.as_tensor(batch.base_mask))]
     huber = RobustLoss("huber", opt.huber_scale) if opt.robust else None
     factors.append(RangeFactor(torch.as_tensor(batch.range_i), torch.as_tensor(batch.range_j),
                                t(batch.range_value - opt.bias), t(batch.range_sigma),
