@@ -5,7 +5,9 @@ RMSE = sqrt(mean of squared position errors) over frames, views and estimated ro
 * multi-robot scenes without anchors: in every reference robot's frame (each view of a
   decentralized tracker; the reference robot itself is excluded), over the observable degrees of
   freedom of :mod:`amber_loc.problem` (z only where observable; when a rotation about the
-  reference is unobservable the estimate is first rotated onto the truth about the reference);
+  reference is unobservable the estimate is first rotated onto the truth about the reference,
+  and, when the frame has no bearing at all, also reflected if that fits better: ranges alone
+  cannot tell a configuration from its mirror image);
 * scenes with anchors: in the map frame.
 
 Robots a tracker marks invalid still count, with whatever pose it returned (a tracker cannot
@@ -58,16 +60,23 @@ class FrameErrors:
 
 
 def _view_error(est: Estimate, v: int, world: np.ndarray, observable: np.ndarray,
-                gauge: bool) -> tuple[float, int, int]:
+                gauge: bool, mirror: bool = False) -> tuple[float, int, int]:
     ref = int(est.refs[v])
     truth = to_reference(world, None if ref == REF_MAP else world[ref])
     robots = np.array([j for j in range(world.shape[0]) if j != ref])
     pos, tru = est.poses[v, robots, :3], truth[robots, :3]
+    candidates = [pos]
     if gauge and robots.size:
-        pos = _align_rotation(pos, tru)
-    err = pos - tru
-    sq = (err[:, :2] ** 2).sum(1) + np.where(observable[:, 2], err[:, 2] ** 2, 0.0)
-    return float(sq.sum()), int(robots.size), int(est.valid[v, robots].sum())
+        candidates = [_align_rotation(pos, tru)]
+        if mirror:  # ranges alone: the reflection is free too
+            flipped = pos * np.array([1.0, -1.0, 1.0])
+            candidates.append(_align_rotation(flipped, tru))
+    sqs = []
+    for cand in candidates:
+        err = cand - tru
+        sqs.append(((err[:, :2] ** 2).sum(1) + np.where(observable[:, 2], err[:, 2] ** 2,
+                                                         0.0)).sum())
+    return float(min(sqs)), int(robots.size), int(est.valid[v, robots].sum())
 
 
 def _align_rotation(pos: np.ndarray, tru: np.ndarray) -> np.ndarray:
@@ -94,7 +103,8 @@ def frame_errors(estimates: Seq[Estimate], seq: Sequence, start: int = 0) -> Fra
             full_obs = np.ones((world.shape[0], 4), bool)
             full_obs[prob.base_robots] = prob.observable
             others = np.array([j for j in range(world.shape[0]) if j != ref])
-            ds, dc, dv = _view_error(est, v, world, full_obs[others], prob.rotation_gauge)
+            ds, dc, dv = _view_error(est, v, world, full_obs[others], prob.rotation_gauge,
+                                     mirror=prob.bearing_vec.shape[0] == 0)
             s, c, v_ok = s + ds, c + dc, v_ok + dv
         sq.append(s)
         count.append(c)
