@@ -537,3 +537,87 @@ def test_bench_report_shape():
     a, s = (next(r for r in res if r["solver"] == n and r["batch"] == 2) for n in ("amber",
                                                                                   "scipy"))
     assert a["final_cost"] == pytest.approx(s["final_cost"], rel=1e-3)  # same problems
+
+
+# -- shared-structure (grid) assembly ----------------------------------------------------------
+
+
+def _shuffled_ranges(factors, seed):
+    """The ranges with rows permuted, a quarter left out and some masked, so that pose pairs
+    have different row counts and are not consecutive: the grid assembly must reorder and pad."""
+    prior, point, ranges, bearings, rel = factors
+    g = torch.Generator().manual_seed(seed)
+    b, k = ranges.indices.shape[:2]
+    perm = torch.randperm(k, generator=g)[:k - k // 4].expand(b, -1)
+    keep = (torch.rand(k - k // 4, generator=g) > 0.1).expand(b, -1)
+    return [prior, point, ranges.select_rows(perm, keep), bearings, rel]
+
+
+@pytest.mark.parametrize("loss", [None, RobustLoss("huber", 1.0)])
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_grid_assembly_equals_dense(monkeypatch, loss, shuffle):
+    import amber_loc.pgo.solver as solver_module
+
+    for b in (1, 3):
+        truth, x0, fixed, factors = mixed_problem(b, 5, 21, loss=loss, outliers=0.1)
+        if shuffle:
+            factors = _shuffled_ranges(factors, 4)
+        out = {}
+        for name, limit in (("grid", 1), ("dense", 10 ** 9)):
+            monkeypatch.setattr(solver_module, "_GRID_MIN_POSES", limit)
+            out[name] = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=6))
+        g, d = out["grid"], out["dense"]
+        assert torch.allclose(g.cost_history, d.cost_history, rtol=1e-10, atol=0)
+        assert torch.allclose(g.x, d.x, rtol=0, atol=1e-9)
+        assert torch.allclose(g.covariance, d.covariance, rtol=1e-8, atol=1e-12)
+        assert torch.equal(g.iterations, d.iterations)
+
+
+def test_grid_assembly_gradients_equal_dense(monkeypatch):
+    import amber_loc.pgo.solver as solver_module
+
+    truth, x0, fixed, factors = mixed_problem(2, 4, 22, loss=RobustLoss("cauchy", 2.0))
+    factors = _shuffled_ranges(factors, 5)
+    prior, point, ranges, bearings, rel = factors
+    grads = {}
+    for name, limit in (("grid", 1), ("dense", 10 ** 9)):
+        monkeypatch.setattr(solver_module, "_GRID_MIN_POSES", limit)
+        meas = ranges.measured.clone().requires_grad_(True)
+        rf = RangeFactor(ranges.indices[..., 0], ranges.indices[..., 1], meas, 0.03, ranges.a,
+                         ranges.b, mask=ranges.weight, loss=ranges.loss)
+        res = solve_pgo(x0, [prior, point, rf, bearings, rel], fixed,
+                        LMOptions(max_iterations=3), differentiable=True)
+        (res.x.sum() + res.covariance.sum() + res.cost.sum()).backward()
+        grads[name] = meas.grad
+    assert torch.allclose(grads["grid"], grads["dense"], rtol=1e-8, atol=1e-10)
+
+
+def test_grid_assembly_is_used_for_bench_sized_problems():
+    import amber_loc.pgo.solver as solver_module
+
+    p = make_range_problems(2, solver_module._GRID_MIN_POSES, seed=1)
+    system = solver_module._System(p.x0, p.fixed, p.factors, reuse_buffer=True)
+    assert any(g.grid is not None for g in system.groups)
+    assert system.buffer is None  # no dense pair product left
+
+
+def test_range_endpoint_packing_equals_per_row_packing():
+    """Large batches with shared rows pack ranges from their distinct ends (tag points computed
+    once per robot): the same values as packing from every row's gathered poses."""
+    p = make_range_problems(64, 6, seed=9)
+    ranges = p.factors[1]
+    assert ranges._endpoint_table() is not None
+    g = torch.Generator().manual_seed(0)
+    x = p.x0 + 0.3 * torch.randn(p.x0.shape, generator=g, dtype=F64)
+    b, m = x.shape[:2]
+    x_cm = torch.cat((x, x.new_zeros(b, 1, 4)), 1).transpose(1, 2).contiguous()
+    idx = torch.where(ranges.indices < 0, m, ranges.indices)
+    index = idx.transpose(1, 2).reshape(b, 1, -1).expand(b, 4, -1)
+    fast = ranges.packed_poses(x_cm, index)
+    slow = ranges.packed(x_cm.gather(2, index))
+    assert torch.allclose(fast, slow, rtol=1e-12, atol=1e-12)
+    # and not used where it would lose gradients w.r.t. the offsets
+    a = ranges.a.clone().requires_grad_(True)
+    rf = RangeFactor(ranges.indices[..., 0], ranges.indices[..., 1], ranges.measured, 0.05, a,
+                     ranges.b)
+    assert rf._endpoint_table() is None

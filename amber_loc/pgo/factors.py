@@ -280,6 +280,12 @@ class Factor(ABC):
         src = torch.cat((jac.reshape(b, k, self.dim, self.arity * 4), r.unsqueeze(-1)), dim=-1)
         return src.permute(0, 3, 2, 1).reshape(b, 4 * self.arity + 1, self.dim * k)
 
+    def packed_poses(self, poses_cm: Tensor, index: Tensor) -> Tensor:
+        """:meth:`packed` at the rows' poses, from all poses ``poses_cm`` (B, 4, M + 1)
+        (component-major, the world frame last) and ``index`` (B, 4, arity * K), the pose of
+        packed column ``a * K + k``. Subclasses may gather less (same values)."""
+        return self.packed(poses_cm.gather(2, index))
+
     def evaluate(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """:meth:`linearize` at the poses of ``x`` (B, M, 4)."""
         return self.linearize(self.gather(x))
@@ -448,6 +454,48 @@ class RangeFactor(Factor):
                           a3.transpose(1, 2).contiguous())  # (B, 3, 2K): slot a in a * K + k
         self._isig_cm = self.inv_sigma.transpose(1, 2)  # (B, 1, K)
         self._neg_scaled_cm = self._neg_scaled.transpose(1, 2)
+        self._endpoints: tuple[Tensor, tuple[Tensor, Tensor, Tensor], Tensor] | None = None
+        self._endpoints_done = False
+
+    def _endpoint_table(self) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor], Tensor] | None:
+        """Distinct row ends (pose, body point) when every problem has the same ones, they are
+        fewer than half the rows (many ranges share a tag) and the batch is large enough to gain
+        from computing them once: their poses (E,) (-1: world), offset
+        terms (each (1, 3, E)) and, per packed column ``a * K + k``, its end (1, 1, 2K). None
+        otherwise. Computed once (factors are immutable)."""
+        if self._endpoints_done:
+            return self._endpoints
+        self._endpoints_done = True
+        b, k = self.batch_size, self.num_rows
+        if b * k < 8192:  # small: the extra ops cost more than the arithmetic they save
+            return None
+        ends = torch.cat((self.indices[..., 0], self.indices[..., 1]), dim=1)  # (B, 2K)
+        offs = torch.cat((self.a, self.b), dim=1)  # (B, 2K, 3)
+        if offs.requires_grad or (b > 1 and not (bool((ends == ends[:1]).all()) and
+                                                bool((offs == offs[:1]).all()))):
+            return None  # (torch.unique has no gradient w.r.t. the offsets)
+        table = torch.cat((ends[0, :, None].to(offs.dtype), offs[0]), dim=1)  # (2K, 4)
+        uniq, inverse = torch.unique(table, dim=0, return_inverse=True)
+        if int(uniq.shape[0]) * 2 > k:
+            return None
+        a1, a2, a3 = _offset_terms(uniq[:, 1:])
+        terms = (a1.t()[None], a2.t()[None], a3.t()[None])
+        self._endpoints = (uniq[:, 0].long(), terms, inverse.reshape(1, 1, 2 * k))
+        return self._endpoints
+
+    def packed_poses(self, poses_cm: Tensor, index: Tensor) -> Tensor:
+        table = self._endpoint_table()
+        if table is None:
+            return self.packed(poses_cm.gather(2, index))
+        pose, (a1, a2, a3), column = table
+        p = poses_cm[:, :, torch.where(pose < 0, poses_cm.shape[2] - 1, pose)]  # (B, 4, E)
+        yaw = p[:, 3:]
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        w = torch.addcmul(torch.addcmul(p[:, :3] + a3, c, a1), s, a2)
+        dw = torch.addcmul(c * a2, s, a1, value=-1.0)
+        b, k = self.batch_size, self.num_rows
+        both = torch.cat((w, dw), dim=1).gather(2, column.expand(b, 6, 2 * k))  # (B, 6, 2K)
+        return self._packed_ends(both[:, :3], both[:, 3:])
 
     def _parts(self, poses: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Residual (B, K, 1), position Jacobians (B, K, 2, 3), yaw Jacobians (B, K, 2, 1)."""
@@ -463,12 +511,16 @@ class RangeFactor(Factor):
         return r, torch.cat((ju, jy), dim=-1).unsqueeze(2)
 
     def packed(self, poses_cm: Tensor) -> Tensor:
-        k = self.num_rows
         yaw = poses_cm[:, 3:]
         c, s = torch.cos(yaw), torch.sin(yaw)  # (B, 1, 2K)
         a1, a2, a3 = self._terms_cm
         w = torch.addcmul(torch.addcmul(poses_cm[:, :3] + a3, c, a1), s, a2)  # (B, 3, 2K)
         dw = torch.addcmul(c * a2, s, a1, value=-1.0)
+        return self._packed_ends(w, dw)
+
+    def _packed_ends(self, w: Tensor, dw: Tensor) -> Tensor:
+        """:meth:`packed` from the ends' world points and yaw derivatives (B, 3, 2K)."""
+        k = self.num_rows
         d = w[..., :k] - w[..., k:]
         # sqrt of a clamped sum (not vector_norm: slow over a non-inner dim; the clamp keeps the
         # gradient finite at zero distance, where u = d / dist = 0)

@@ -12,7 +12,11 @@ Problem ``b`` has poses :math:`x_b \in \mathbb{R}^{M \times 4}` and cost
    :math:`g = \tilde J^T \tilde r` and :math:`\tilde r^T \tilde r`. Rows touching one free pose
    (priors, extrinsics, tag-anchor ranges, ranges to fixed robots) only add 4x4 diagonal blocks,
    summed per pose by a one-hot product. Fixed poses have zero rows and columns in :math:`H`;
-   an identity block is added there, so their step is 0.
+   an identity block is added there, so their step is 0. With ``M >= 10`` poses and the same
+   rows in every problem (:func:`_grid`), the dense product is replaced by a sparse assembly:
+   pair rows are grouped by pose pair, each pair's :math:`[J_i\ J_j]^T[J_i\ J_j\ r]` (8 x 9) is
+   summed over its rows and scattered into :math:`H` and :math:`g` (about 72 products per row
+   instead of :math:`(4M + 2)^2`).
 2. Damped system (Marquardt scaling with a floor): :math:`(H + \lambda\,\mathrm{diag}(\max(
    \mathrm{diag}\,H, d_{\min})))\,\delta = -g`, solved by batched Cholesky. If a factorization
    fails (not positive definite in floating point) :math:`\lambda` of that problem is raised
@@ -42,7 +46,8 @@ restricted to free poses; not the inverse of the diagonal block, which would ign
 coupling). Fixed poses get zeros; problems whose :math:`H` is singular get NaN blocks.
 
 Performance: per iteration one linearization (about 50 torch kernels for priors plus ranges,
-one batched product), one batched Cholesky factorization and solve, and NumPy bookkeeping;
+one batched product or the grouped pair assembly), one batched Cholesky factorization and solve,
+and NumPy bookkeeping on one host copy;
 nothing loops over robots or factors' rows in Python. The arithmetic is tiny, so run it with
 ``torch.set_num_threads(1)`` on small or shared machines: intra-op threads only add
 synchronization (on a loaded 2-core box, 2 threads made a 16-robot solve 5-15x slower).
@@ -168,6 +173,8 @@ class _Group:
     single_rows: Tensor | None  # (B, 5, dim * k1): free slot's 4 entries + residual (arity 2)
     single_pose: Tensor  # (B, dim * k1) pose of each single column (M: no free pose)
     scale: Tensor | None  # (B, 1, dim * K) sqrt(weight) when not all 1 (trivial loss only)
+    grid: tuple[int, int] | None = None  # (p, P): pair rows as a (slot, key) grid, see _grid
+    grid_index: Tensor | None = None  # (B, 72 * P) into [H (n * n) | g (n)], flattened
 
 
 @dataclass
@@ -207,6 +214,62 @@ def _split(t: Tensor, d: int, k: int, k2: int) -> tuple[Tensor, Tensor]:
             v[..., k2:].reshape(t.shape[0], t.shape[1], d * (k - k2)))
 
 
+_GRID_MIN_POSES = 10  # below, the dense product is cheaper
+
+
+def _grid(f: Factor, free: Tensor, k2: int) -> tuple[Factor, int, int] | None:
+    """Pair rows (the first ``k2``, both slots free) of a factor whose rows are the same in every
+    problem, as a grid of keys ``q < P`` (ordered pose pairs) with ``p`` rows each: the ``t``-th
+    row of key ``q`` is row ``q * p + t`` (keys with fewer rows are padded with inactive rows).
+    Returns the factor (reordered only where needed: often the given order already is a grid;
+    pair rows first, then the single rows) with ``p`` and ``P``, or None when the problems
+    differ or padding would more than double the rows."""
+    b, k = f.indices.shape[:2]
+    if b > 1 and not (bool((f.indices == f.indices[:1]).all()) and
+                      bool((free == free[:1]).all()) and bool((f.active == f.active[:1]).all())):
+        return None
+    ij = f.indices[0, :k2]
+    key = ij[:, 0] * (int(ij.max()) + 1) + ij[:, 1]
+    key_np = key.cpu().numpy()  # host: cheaper for these few small checks
+    starts = np.flatnonzero(np.concatenate(([True], key_np[1:] != key_np[:-1])))
+    runs = np.diff(np.append(starts, k2))
+    if (runs == runs[0]).all() and np.unique(key_np).size == starts.size:
+        return f, int(runs[0]), int(starts.size)  # already a grid: consecutive equal runs
+    uniq, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
+    q, p = int(uniq.numel()), int(counts.max())
+    if p * q > 2 * k2:
+        return None
+    order = torch.argsort(inverse, stable=True)  # rows of each key, consecutive
+    start = torch.cumsum(counts, 0) - counts
+    t = torch.arange(p, device=key.device)
+    valid = t < counts[:, None]  # (P, p)
+    pos = order[torch.where(valid, start[:, None] + t, start[:, None])]  # (P, p) row indices
+    index = torch.cat((pos.reshape(-1), torch.arange(k2, k, device=key.device)))
+    valid_all = torch.cat((valid.reshape(-1), torch.ones(k - k2, dtype=torch.bool,
+                                                          device=key.device)))
+    return f.select_rows(index.expand(b, -1), valid_all.expand(b, -1)), p, q
+
+
+def _grid_gram(pair: Tensor, d: int, p: int, q: int) -> Tensor:
+    r"""Per key of a pair grid ``[J_i | J_j | r]`` (B, 9, d * P * p) (see :func:`_grid`; column
+    ``(e * P + q) * p + t``): the sums over its rows of :math:`[J_i\ J_j]^T [J_i\ J_j\ r]`, as
+    (B, 72 * P) in the order (8, 9, P), or for B = 1 (one batched product over the keys: fewest
+    ops) in the order (P, 8, 9). For B > 1 the rows are first made slot-major (one copy), so
+    that the accumulation reads contiguous slices."""
+    b = pair.shape[0]
+    if b == 1:
+        w = pair.reshape(9, d, q, p).permute(2, 0, 1, 3).reshape(q, 9, d * p)
+        return torch.bmm(w[:, :8], w.transpose(1, 2)).reshape(1, 72 * q)
+    v = pair.reshape(b, 9, d, q, p).transpose(3, 4).contiguous()  # (B, 9, d, p, P)
+    acc: Tensor | None = None
+    for e in range(d):
+        for t in range(p):
+            a, c = v[:, :8, None, e, t], v[:, None, :, e, t]
+            acc = a * c if acc is None else acc.addcmul_(a, c)
+    assert acc is not None
+    return acc.reshape(b, 72 * q)
+
+
 class _System:
     r"""Assembles :math:`H`, :math:`g` and the cost of all factors at poses ``x``.
 
@@ -234,16 +297,23 @@ class _System:
                                       torch.zeros_like(free[..., 0]))
             if ordered is not f:
                 f, free = ordered, self._free_slots(ordered, fixed_ext)
+            grid = _grid(f, free, k2) if a == 2 and k2 and m >= _GRID_MIN_POSES else None
+            if grid is not None:
+                f, k2 = grid[0], grid[1] * grid[2]
+                free = self._free_slots(f, fixed_ext)
             k = f.num_rows
             k1 = k - k2
             idx = torch.where(f.indices < 0, m, f.indices)  # (B, K, A)
-            cols = torch.where(free.unsqueeze(-1), 4 * idx.unsqueeze(-1) +
-                               torch.arange(4, device=dev), self.n)  # (B, K, A, 4)
-            cols = torch.cat((cols.reshape(b, k, 4 * a),
-                              torch.full((b, k, 1), self.n + 1, dtype=cols.dtype, device=dev)),
-                             dim=-1).transpose(1, 2)  # (B, 4A + 1, K)
-            cols = cols.unsqueeze(2).expand(b, 4 * a + 1, d, k).reshape(b, 4 * a + 1, d * k)
-            pair_cols = _split(cols, d, k, k2)[0].contiguous()
+            if k2 and grid is None:  # rows of the dense transposed pair Jacobian
+                cols = torch.where(free[:, :k2].unsqueeze(-1), 4 * idx[:, :k2].unsqueeze(-1) +
+                                   torch.arange(4, device=dev), self.n)  # (B, k2, A, 4)
+                cols = torch.cat((cols.reshape(b, k2, 4 * a), torch.full(
+                    (b, k2, 1), self.n + 1, dtype=cols.dtype, device=dev)),
+                    dim=-1).transpose(1, 2)  # (B, 4A + 1, k2)
+                pair_cols = cols.unsqueeze(2).expand(b, 4 * a + 1, d, k2).reshape(
+                    b, 4 * a + 1, d * k2).contiguous()
+            else:
+                pair_cols = torch.zeros(b, 4 * a + 1, 0, dtype=torch.long, device=dev)
             slot = free[:, k2:].long().argmax(-1)  # free slot of single rows (0 if none)
             has = free[:, k2:].any(-1)
             pose = torch.where(has, idx[:, k2:].gather(2, slot.unsqueeze(-1)).squeeze(-1), m)
@@ -257,9 +327,22 @@ class _System:
             if f.loss.is_trivial and not bool((f.weight == 1).all()):
                 scale = torch.sqrt(f.weight).repeat(1, d).unsqueeze(1)
             gather_index = idx.transpose(1, 2).reshape(b, 1, a * k).expand(b, 4, a * k)
-            self.groups.append(_Group(f, k2, k1, gather_index, pair_cols, pair_rows,
-                                      single_rows, single_pose, scale))
-            pair_rows += k2 * d
+            group = _Group(f, k2, k1, gather_index, pair_cols, pair_rows, single_rows,
+                           single_pose, scale)
+            if grid is not None:
+                p, q = grid[1], grid[2]
+                i, j = idx[0, :k2:p, 0], idx[0, :k2:p, 1]  # key q: the rows q * p + t, t < p
+                comp = torch.arange(4, device=dev)
+                rows = torch.cat((4 * i[None] + comp[:, None], 4 * j[None] + comp[:, None]))
+                cols = torch.cat((rows, torch.full((1, q), -1, dtype=rows.dtype, device=dev)))
+                flat = torch.where(cols[None] >= 0, rows[:, None] * self.n + cols[None],
+                                   self.n * self.n + rows[:, None])  # (8, 9, P)
+                if b == 1:
+                    flat = flat.permute(2, 0, 1)  # the order of _grid_gram for B = 1
+                group.grid, group.grid_index = (p, q), flat.reshape(1, 72 * q).expand(b, -1)
+            else:
+                pair_rows += k2 * d
+            self.groups.append(group)
             poses.append(single_pose)
         self.pair_rows = pair_rows
         single_pose_all = torch.cat(poses, 1) if poses else \
@@ -270,7 +353,8 @@ class _System:
         self.fixed_eye = torch.diag_embed(fixed.to(dt).repeat_interleave(4, dim=1)) \
             if bool(fixed.any()) else None
         self.world = x0.new_zeros(b, 1, 4)
-        self.buffer = x0.new_zeros(b, self.n + 2, pair_rows) if reuse_buffer else None
+        self.buffer = x0.new_zeros(b, self.n + 2, pair_rows) if reuse_buffer and pair_rows \
+            else None
 
     @staticmethod
     def _free_slots(f: Factor, fixed_ext: Tensor) -> Tensor:
@@ -289,10 +373,12 @@ class _System:
                 x.new_zeros(b, n + 2, self.pair_rows)
         singles: list[Tensor] = []
         extra: Tensor | None = None
+        hg: Tensor | None = None
+        rr_grid: Tensor | None = None
         for grp in self.groups:
             f = grp.factor
             k, d = f.num_rows, f.dim
-            src = f.packed(x_cm.gather(2, grp.gather_index))  # (B, 4A + 1, d * K)
+            src = f.packed_poses(x_cm, grp.gather_index)  # (B, 4A + 1, d * K)
             scale = grp.scale
             if not f.loss.is_trivial:
                 s = src[:, -1].reshape(b, d, k).square().sum(1)
@@ -306,7 +392,15 @@ class _System:
             if scale is not None:
                 src = src * scale
             pair, single = _split(src, d, k, grp.k2)
-            if grp.k2:
+            if grp.grid is not None:
+                p, q = grp.grid
+                if hg is None:
+                    hg = x.new_zeros(b, n * n + n)
+                assert grp.grid_index is not None
+                hg.scatter_add_(1, grp.grid_index, _grid_gram(pair, d, p, q))
+                grid_rr = pair[:, 8].square().sum(-1)
+                rr_grid = grid_rr if rr_grid is None else rr_grid + grid_rr
+            elif grp.k2:
                 assert jt is not None
                 jt.narrow(2, grp.pair_row0, grp.k2 * d).scatter_(1, grp.pair_cols, pair)
             if grp.k1:
@@ -315,8 +409,16 @@ class _System:
         if jt is not None:
             gram = torch.bmm(jt, jt.transpose(1, 2))
             h, g, rr = gram[:, :n, :n], gram[:, :n, n + 1], gram[:, n + 1, n + 1]
+            if hg is not None:
+                h = h + hg[:, :n * n].view(b, n, n)
+                g = g + hg[:, n * n:]
+        elif hg is not None:
+            h, g = hg[:, :n * n].view(b, n, n), hg[:, n * n:]
+            rr = x.new_zeros(b)
         else:
             h, g, rr = x.new_zeros(b, n, n), x.new_zeros(b, n), x.new_zeros(b)
+        if rr_grid is not None:
+            rr = rr + rr_grid
         if singles:
             s_all = torch.cat(singles, dim=2) if len(singles) > 1 else singles[0]  # (B, 5, S)
             outer = (s_all[:, :4, None, :] * s_all[:, None, :, :]).reshape(b, 20, self.single_count)
@@ -477,27 +579,37 @@ def _solve(x0: Tensor, factors: list[Factor], fixed: Tensor, options: LMOptions,
         delta, dmp, ok = _damped_step(lin, lam_used, options)
         x_new = x - delta.reshape(b, m, 4)
         new = system.linearize(x_new)
-        new_cost = _np(new.cost)
-        d_np = _np(delta)
+        n = 4 * m  # one host copy of everything the bookkeeping reads
+        host = _np(torch.cat([t.detach().reshape(b, -1) for t in (
+            new.cost, delta, x, dmp, lin.g, new.g)], dim=1))
+        new_cost, d_np = host[:, 0], host[:, 1:1 + n]
+        x_np, dmp_np = host[:, 1 + n:1 + 2 * n], host[:, 1 + 2 * n:1 + 3 * n]
+        g_old, g_new = host[:, 1 + 3 * n:1 + 4 * n], host[:, 1 + 4 * n:]
         actual = cost - new_cost
         if lm:
             accept = ok & active & (actual > 0)
         else:
             accept = ok & active & np.isfinite(new_cost)
         iterations += active
-        x_scale = np.abs(_np(x)).reshape(b, -1).max(1)
+        x_scale = np.abs(x_np).max(1, initial=0.0)
         small_step = np.abs(d_np).max(1) <= step_tol * (x_scale + step_tol)
         small_decrease = accept & (actual <= tol * np.abs(cost))
         if lm:  # predicted decrease 0.5 d'(lambda D d' + g), from the old g
-            pred = 0.5 * (lam_used * (_np(dmp) * d_np * d_np).sum(1) + (_np(lin.g) * d_np).sum(1))
+            pred = 0.5 * (lam_used * (dmp_np * d_np * d_np).sum(1) + (g_old * d_np).sum(1))
         if accept.all():
+            x, lin = x_new, new
+        elif accept.any() and not differentiable:  # overwrite the (fresh) trial's rejects
+            rej = torch.from_numpy(np.flatnonzero(~accept)).to(dev)
+            x_new[rej], new.h[rej], new.g[rej], new.cost[rej] = \
+                x[rej], lin.h[rej], lin.g[rej], lin.cost[rej]
             x, lin = x_new, new
         elif accept.any():
             mask = torch.from_numpy(accept).to(dev)
             x = torch.where(mask[:, None, None], x_new, x)
             lin = _select(mask, new, lin)
         cost = np.where(accept, new_cost, cost)
-        small_grad = np.abs(_np(lin.g)).max(1) <= options.grad_tol
+        small_grad = np.abs(np.where(accept[:, None], g_new, g_old)).max(
+            1, initial=0.0) <= options.grad_tol
         converged |= active & (small_step | small_decrease | small_grad)
         active &= ~converged
         if lm:
