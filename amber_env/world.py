@@ -26,8 +26,9 @@ from .geometry import Boxes, points_in_boxes_margin, wrap_angle
 __all__ = ["World", "WorldState", "action_dim"]
 
 _F = pymunk.batch.BodyFields
-_READ = _F.POSITION | _F.ANGLE | _F.VELOCITY | _F.ANGULAR_VELOCITY
-_WRITE = _F.VELOCITY | _F.ANGULAR_VELOCITY
+# One field per batch call: pymunk's (experimental) batch API has changed the order in which it
+# packs several fields (7.3: position, angle, ...; 7.4: angle, position, ...).
+_READ = ((_F.POSITION, 2), (_F.ANGLE, 1), (_F.VELOCITY, 2), (_F.ANGULAR_VELOCITY, 1))
 
 
 def action_dim(cfg: EnvConfig) -> int:
@@ -224,19 +225,24 @@ class World:
     def _read(self) -> np.ndarray:
         """(N, 6) x, y, angle, vx, vy, angular velocity of the robot bodies (one C call)."""
         assert self.space is not None
-        buf = pymunk.batch.Buffer()
-        pymunk.batch.get_space_bodies(self.space, _READ, buf)
-        flat = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(self._n_batch, 6)
-        return flat[: len(self.bodies)]
+        n, cols = len(self.bodies), []
+        for field_, width in _READ:
+            buf = pymunk.batch.Buffer()
+            pymunk.batch.get_space_bodies(self.space, field_, buf)
+            data = np.frombuffer(buf.float_buf(), dtype=np.float64)
+            cols.append(data.reshape(self._n_batch, width)[:n])
+        return np.concatenate(cols, axis=1)
 
     def _write(self, vel: np.ndarray) -> None:
         """Set (N, 3) world velocity vx, vy and angular velocity of the robot bodies."""
-        buf = pymunk.batch.Buffer()
-        full = np.zeros((self._n_batch, 3))  # static bodies keep zero velocity
-        full[: len(self.bodies)] = vel
-        buf.set_float_buf(full.ravel())
         assert self.space is not None
-        pymunk.batch.set_space_bodies(self.space, _WRITE, buf)
+        n = len(self.bodies)
+        for field_, part in ((_F.VELOCITY, vel[:, :2]), (_F.ANGULAR_VELOCITY, vel[:, 2:])):
+            full = np.zeros((self._n_batch, part.shape[1]))  # static bodies keep zero velocity
+            full[:n] = part
+            buf = pymunk.batch.Buffer()
+            buf.set_float_buf(full.ravel())
+            pymunk.batch.set_space_bodies(self.space, field_, buf)
 
     def state(self) -> WorldState:
         flat = self._read()

@@ -79,3 +79,16 @@ def test_aerial_altitude_channel_is_limited():
     r = u.cfg.robot
     assert z.max() == pytest.approx(r.z_max) and z.min() == pytest.approx(r.z_min)
     assert np.abs(np.diff(z, axis=0)).max() <= r.max_vz * u.cfg.world.dt + 1e-9
+
+
+def test_batched_body_io_matches_pymunk_properties():
+    env = swarm_v0.parallel_env("cluttered_lab")
+    env.reset(seed=1)
+    w = env.unwrapped.world
+    vel = np.column_stack([np.linspace(-1, 1, 5), np.linspace(2, 0, 5), np.linspace(0.1, 0.5, 5)])
+    w._write(vel)
+    flat = w._read()
+    for k, body in enumerate(w.bodies):
+        assert tuple(flat[k, :2]) == tuple(body.position) and flat[k, 2] == body.angle
+        assert tuple(flat[k, 3:5]) == tuple(body.velocity) == tuple(vel[k, :2])
+        assert flat[k, 5] == body.angular_velocity == vel[k, 2]
