@@ -46,7 +46,9 @@ def _load(name):
 
 def test_every_example_has_main_and_runs_tiny(tmp_path):
     names = sorted(p.stem for p in (ROOT / "examples").glob("*.py"))
-    assert {"quickstart", "scripted_formation"} <= set(names)
+    assert {"quickstart", "scripted_formation", "track_scene"} <= set(names)
+    rows = _load("track_scene").main(scene="square", frames=10, methods="oracle,ekf")
+    assert {r["method"] for r in rows} == {"oracle", "ekf"}
     _load("quickstart").main(robots=3, steps=5)
     _load("scripted_formation").main(robots=3, steps=5, out=str(tmp_path / "f.gif"))
     for n in names:
