@@ -296,7 +296,9 @@ def test_batched_equals_per_problem():
     for n, (_, x, fx, fs) in enumerate(probs):
         one = solve_pgo(x, fs, fx, TIGHT)
         m = x.shape[1]
-        torch.testing.assert_close(res.x[n, :m], one.x[0], rtol=0, atol=1e-9)
+        # 1e-8: batch 1 may run on the NumPy backend, batch 3 on torch; at this tight tolerance
+        # their last steps differ by summation-order rounding only (~1.5e-9).
+        torch.testing.assert_close(res.x[n, :m], one.x[0], rtol=0, atol=1e-8)
         torch.testing.assert_close(res.cost[n], one.cost[0], rtol=1e-10, atol=0)
         torch.testing.assert_close(res.covariance[n, :m], one.covariance[0], rtol=1e-6,
                                    atol=1e-12)
@@ -416,7 +418,8 @@ def test_masked_nan_rows_are_ignored():
     padded = RangeFactor(i, j, meas, sig, a, b, mask=mask)
     ref = solve_pgo(x0, factors, fixed, TIGHT)
     res = solve_pgo(x0, factors[:2] + [padded] + factors[3:], fixed, TIGHT, differentiable=True)
-    torch.testing.assert_close(res.x.detach(), ref.x, rtol=0, atol=1e-10)
+    # ref may run on the NumPy backend (small, non-differentiable), res on torch: rounding only
+    torch.testing.assert_close(res.x.detach(), ref.x, rtol=0, atol=1e-8)
     res.x.sum().backward()
     assert torch.isfinite(meas.grad).all() and (meas.grad[:, k:] == 0).all()
 

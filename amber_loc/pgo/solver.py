@@ -539,6 +539,16 @@ def _wrap_free(x: Tensor, fixed: Tensor) -> Tensor:
     return torch.where(fixed.unsqueeze(-1), x, wrapped)
 
 
+NUMPY_MAX_BATCH = 4
+NUMPY_DTYPES = (torch.float32, torch.float64)
+"""Non-differentiable CPU solves of at most ``NUMPY_MAX_BATCH`` problems in one of
+``NUMPY_DTYPES`` run on the NumPy backend (:mod:`amber_loc.pgo.np_backend`: the same algorithm,
+2-3x faster at B = 1 where torch's per-op overhead dominates; about even with torch at B = 4 and
+16 robots). Near the float64 noise floor (tight tolerances) the two backends' last steps differ
+by summation-order rounding (~1.5e-9 in poses), so a NumPy solve and a torch solve of the same
+problem agree to ~1e-8, not bit for bit."""
+
+
 def solve_pgo(x0: Tensor, factors: Sequence[Factor], fixed: Tensor | None = None,
               options: LMOptions | None = None, differentiable: bool = False) -> PGOResult:
     """Minimize the factors' cost over the free poses of every problem (see module doc).
@@ -548,6 +558,11 @@ def solve_pgo(x0: Tensor, factors: Sequence[Factor], fixed: Tensor | None = None
     """
     options = options if options is not None else LMOptions()
     fixed = _check_inputs(x0, fixed, list(factors), options)
+    if not differentiable and int(x0.shape[0]) <= NUMPY_MAX_BATCH and x0.dtype in NUMPY_DTYPES:
+        from . import np_backend  # (imports this module)
+
+        if np_backend.supports(x0, factors):  # small CPU solves: NumPy has less per-op overhead
+            return np_backend.solve_numpy(x0, list(factors), fixed, options)
     grad_mode = torch.enable_grad() if differentiable else torch.no_grad()
     with grad_mode:
         return _solve(x0, list(factors), fixed, options, differentiable)

@@ -1,0 +1,265 @@
+"""The NumPy backend of the pose-graph solver reproduces the torch path (every factor type,
+robust losses, fixed poses, masks, batch 1 and 3, float32 and float64, LM and Gauss-Newton)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from amber_loc.pgo import (
+    BearingFactor,
+    LMOptions,
+    PointFactor,
+    PosePrior,
+    RangeFactor,
+    RelativePositionFactor,
+    RobustLoss,
+    solve_pgo,
+    wrap_angle,
+)
+from amber_loc.pgo import solver as solver_mod
+from amber_loc.pgo.factors import Factor
+from amber_loc.pgo.np_backend import solve_numpy, supports
+from amber_loc.pgo.synthetic import make_range_problems
+
+F64 = torch.float64
+TAGS = torch.tensor([[0.2, 0.1, 0.05], [-0.2, -0.1, 0.0]], dtype=F64)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def _world(x, off):
+    c, s = torch.cos(x[..., 3]), torch.sin(x[..., 3])
+    return x[..., :3] + torch.stack((c * off[..., 0] - s * off[..., 1],
+                                     s * off[..., 0] + c * off[..., 1], off[..., 2]), -1)
+
+
+def _to_body(x, v):
+    c, s = torch.cos(x[..., 3]), torch.sin(x[..., 3])
+    return torch.stack((c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1],
+                        v[..., 2]), -1)
+
+
+def problem(b, m, seed, dtype=F64, loss=None, outliers=0.0, bearing="chordal", n_fixed=1,
+            full_prior=False, masks=False):
+    """Every factor type; the first ``n_fixed`` robots fixed at their true poses."""
+    g = torch.Generator().manual_seed(seed)
+    n = lambda *s: torch.randn(*s, generator=g, dtype=F64)  # noqa: E731
+    t = lambda v: v.to(dtype)  # noqa: E731
+    truth = torch.cat([torch.rand(b, m, 2, generator=g, dtype=F64) * 6,
+                       torch.rand(b, m, 1, generator=g, dtype=F64) * 2,
+                       (torch.rand(b, m, 1, generator=g, dtype=F64) * 2 - 1) * math.pi], -1)
+    anchors = torch.tensor([[0.0, 0.0, 0.0], [6.0, 0.0, 2.5], [0.0, 6.0, 1.0]], dtype=F64)
+    free = torch.arange(n_fixed, m)
+    sig = torch.tensor([0.2, 0.2, 0.2, 0.1], dtype=F64)
+    mean = truth[:, n_fixed:] + n(b, m - n_fixed, 4) * sig
+    mean[..., 3] = wrap_angle(mean[..., 3])
+    kp = m - n_fixed
+    if full_prior:
+        prior = PosePrior(free.expand(b, -1), t(mean),
+                          sqrt_info=t(torch.diag_embed(1.0 / sig).expand(b, kp, 4, 4).clone()))
+    else:
+        prior = PosePrior(free.expand(b, -1), t(mean), sigma=t(sig.expand(b, kp, 4)))
+    x0 = torch.cat([truth[:, :n_fixed], mean], 1)
+    i1 = torch.full((b, 1), n_fixed, dtype=torch.long)
+    tag = _world(truth[:, n_fixed:n_fixed + 1], TAGS[0].expand(b, 1, 3)) + 0.05 * n(b, 1, 3)
+    point = PointFactor(i1, t(tag), t(TAGS[0].expand(b, 1, 3)),
+                        sqrt_info=t(torch.diag_embed(torch.full((b, 1, 3), 20.0, dtype=F64))))
+    rows = [(r1, r2, t1, t2) for r1 in range(m) for r2 in range(r1 + 1, m)
+            for t1 in range(2) for t2 in range(2)]
+    rows += [(r, -1, tt, a) for r in range(m) for tt in range(2) for a in range(3)]
+    ri, rj, ta, tb = (torch.tensor(c).expand(b, -1) for c in zip(*rows, strict=True))
+    a_off, b_off = TAGS[ta], torch.where((rj >= 0)[..., None], TAGS[tb % 2], anchors[tb])
+    ends = _world(truth.gather(1, ri[..., None].expand(-1, -1, 4)), a_off)
+    other = torch.where((rj >= 0)[..., None],
+                        _world(truth.gather(1, rj.clamp(min=0)[..., None].expand(-1, -1, 4)),
+                               b_off), b_off)
+    dist = (ends - other).norm(dim=-1) + 0.03 * n(*ri.shape)
+    bad = torch.rand(ri.shape, generator=g) < outliers
+    dist = dist + bad * (1.0 + 3.0 * torch.rand(ri.shape, generator=g, dtype=F64))
+    mask = None
+    if masks:  # float weights, some rows off
+        mask = t(torch.rand(ri.shape, generator=g, dtype=F64) + 0.5)
+        mask[:, ::7] = 0.0
+    ranges = RangeFactor(ri, rj, t(dist), 0.03, t(a_off), t(b_off), mask=mask, loss=loss)
+    bi = torch.tensor([0] * (m - 1) + [1]).expand(b, -1)
+    bj = torch.tensor(list(range(1, m)) + [-1]).expand(b, -1)
+    cam = torch.tensor([0.1, 0.0, 0.2], dtype=F64).expand(b, m, 3)
+    obs = truth.gather(1, bi[..., None].expand(-1, -1, 4))
+    tgt_off = TAGS[0].expand(b, m, 3).clone()
+    tgt_off[:, -1] = anchors[1]
+    tgt = torch.where((bj >= 0)[..., None],
+                      _world(truth.gather(1, bj.clamp(min=0)[..., None].expand(-1, -1, 4)),
+                             tgt_off), tgt_off)
+    u = _to_body(obs, tgt - _world(obs, cam)) + 0.01 * n(b, m, 3)
+    bearings = BearingFactor(bi, bj, t(u), 0.01, t(cam), t(tgt_off), loss=loss,
+                             residual=bearing)
+    ki = torch.tensor([1] * (m - 2) + [2]).expand(b, -1)
+    kj = torch.tensor(list(range(2, m)) + [-1]).expand(b, -1)
+    tj = torch.cat([truth[:, 2:, :3], torch.zeros(b, 1, 3, dtype=F64)], 1)
+    z = _to_body(truth[:, ki[0]], tj - truth[:, ki[0], :3]) + 0.05 * n(b, m - 1, 3)
+    rel = RelativePositionFactor(ki, kj, t(z), sigma=t(torch.tensor([0.05, 0.05, 0.1],
+                                                                       dtype=F64).expand(
+        b, m - 1, 3)))
+    fixed = torch.zeros(b, m, dtype=torch.bool)
+    fixed[:, :n_fixed] = True
+    return t(x0), fixed, [prior, point, ranges, bearings, rel]
+
+
+def torch_path(x0, factors, fixed, options):
+    with torch.no_grad():
+        return solver_mod._solve(x0, list(factors), fixed, options, False)
+
+
+def assert_same(a, b, cost_rtol=1e-5, x_atol=1e-4, cov_rtol=1e-3):
+    assert a.x.dtype == b.x.dtype and a.cost.dtype == b.cost.dtype
+    assert a.covariance.dtype == b.covariance.dtype
+    assert a.iterations.dtype == b.iterations.dtype == torch.int64
+    assert a.converged.dtype == b.converged.dtype == torch.bool
+    assert torch.equal(a.iterations, b.iterations)
+    assert torch.equal(a.converged, b.converged)
+    assert a.cost_history.shape == b.cost_history.shape
+    scale = a.cost_history.abs().double().clamp_min(1e-12)
+    assert ((a.cost_history.double() - b.cost_history.double()).abs() / scale).max() <= cost_rtol
+    torch.testing.assert_close(a.cost.double(), b.cost.double(), rtol=cost_rtol, atol=1e-9)
+    d = a.x.double() - b.x.double()
+    d[..., 3] = wrap_angle(d[..., 3])
+    assert d.numel() == 0 or d.abs().max() <= x_atol
+    ca, cb = a.covariance.double(), b.covariance.double()
+    assert torch.equal(ca.isnan(), cb.isnan())
+    ok = ~ca.isnan()
+    if ok.any():
+        err = (ca[ok] - cb[ok]).abs().max() / ca[ok].abs().max().clamp_min(1e-30)
+        assert err <= cov_rtol
+
+
+# float64: the default tolerances; float32: a relative tolerance well above float32 noise, so
+# both stop on the same iteration (near the noise floor the last accepted step is a coin flip)
+OPTS = {F64: LMOptions(max_iterations=30), torch.float32: LMOptions(max_iterations=30, tol=1e-3)}
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("b", [1, 3])
+@pytest.mark.parametrize("loss", [None, RobustLoss("huber", 1.5), RobustLoss("cauchy", 2.0)])
+def test_matches_torch(dtype, b, loss):
+    x0, fixed, factors = problem(b, 5, seed=b + 7, dtype=dtype, loss=loss, outliers=0.1)
+    assert supports(x0, factors)
+    opts = OPTS[dtype]
+    ref = torch_path(x0, factors, fixed, opts)
+    out = solve_numpy(x0, factors, fixed, opts)
+    assert_same(ref, out)
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("kw", [dict(bearing="cross"), dict(full_prior=True, masks=True),
+                                dict(n_fixed=2), dict(n_fixed=0)])
+def test_variants_match_torch(dtype, kw):
+    x0, fixed, factors = problem(3, 5, seed=3, dtype=dtype, **kw)
+    opts = OPTS[dtype]
+    assert_same(torch_path(x0, factors, fixed, opts), solve_numpy(x0, factors, fixed, opts))
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("b", [1, 3])
+def test_single_row_split_matches_torch(monkeypatch, dtype, b):
+    """The (off by default) per-pose assembly of rows touching one free pose."""
+    monkeypatch.setattr("amber_loc.pgo.np_backend._SPLIT_SINGLE", True)
+    for kw in (dict(n_fixed=1), dict(n_fixed=2, masks=True, loss=RobustLoss("huber", 1.0))):
+        x0, fixed, factors = problem(b, 5, seed=21, dtype=dtype, **kw)
+        opts = OPTS[dtype]
+        assert_same(torch_path(x0, factors, fixed, opts), solve_numpy(x0, factors, fixed, opts))
+
+
+@pytest.mark.parametrize("b", [1, 2])
+def test_gauss_newton_and_fixed_iterations(b):
+    x0, fixed, factors = problem(b, 4, seed=11)
+    for opts in (LMOptions(method="gauss_newton", max_iterations=8),
+                 LMOptions(max_iterations=3, tol=0.0, step_tol=0.0, grad_tol=0.0),
+                 LMOptions(max_iterations=5, covariance=False)):
+        assert_same(torch_path(x0, factors, fixed, opts), solve_numpy(x0, factors, fixed, opts))
+
+
+def test_synthetic_range_problems():
+    for dt in (F64, torch.float32):
+        prob = make_range_problems(1, 12, seed=5, dtype=dt)
+        opts = OPTS[dt]
+        assert_same(torch_path(prob.x0, prob.factors, prob.fixed, opts),
+                    solve_numpy(prob.x0, prob.factors, prob.fixed, opts))
+        prob = make_range_problems(2, 6, anchors=0, seed=6, dtype=dt)  # robot 0 fixed
+        assert_same(torch_path(prob.x0, prob.factors, prob.fixed, opts),
+                    solve_numpy(prob.x0, prob.factors, prob.fixed, opts))
+
+
+def test_singular_and_degenerate_problems():
+    # only ranges between two free robots: H is singular (gauge), covariances NaN
+    x0, fixed, factors = problem(2, 4, seed=2)
+    opts = LMOptions(max_iterations=5)
+    ranges = [f for f in factors if isinstance(f, RangeFactor)]
+    fixed0 = torch.zeros_like(fixed)
+    ref = torch_path(x0, ranges[:1], fixed0, opts)
+    out = solve_numpy(x0, ranges[:1], fixed0, opts)
+    assert_same(ref, out)
+    # all fixed: nothing to do
+    allfix = torch.ones_like(fixed)
+    ref, out = torch_path(x0, factors, allfix, opts), solve_numpy(x0, factors, allfix, opts)
+    assert_same(ref, out)
+    assert out.converged.all() and (out.iterations == 0).all()
+    assert (out.covariance == 0).all()
+    # no factors
+    ref, out = torch_path(x0, [], fixed, opts), solve_numpy(x0, [], fixed, opts)
+    assert_same(ref, out)
+    # no poses
+    empty = torch.zeros(2, 0, 4, dtype=F64)
+    nofix = torch.zeros(2, 0, dtype=torch.bool)
+    ref, out = torch_path(empty, [], nofix, opts), solve_numpy(empty, [], nofix, opts)
+    assert_same(ref, out)
+
+
+def test_dispatch(monkeypatch):
+    x0, fixed, factors = problem(1, 4, seed=4, dtype=torch.float32)
+    opts = LMOptions(max_iterations=10, tol=1e-3)
+    calls = []
+    real = solve_numpy
+    monkeypatch.setattr("amber_loc.pgo.np_backend.solve_numpy",
+                        lambda *a: calls.append(1) or real(*a))
+    res = solve_pgo(x0, factors, fixed, opts)
+    assert calls and solver_mod.NUMPY_MAX_BATCH >= 1
+    assert_same(torch_path(x0, factors, fixed, opts), res)
+    # float64 small batches go to NumPy too; large batches stay on torch
+    x64, fx64, f64 = problem(1, 4, seed=4)
+    solve_pgo(x64, f64, fx64, opts)
+    assert len(calls) == 2
+    xb, fxb, fb = problem(solver_mod.NUMPY_MAX_BATCH + 1, 4, seed=4, dtype=torch.float32)
+    solve_pgo(xb, fb, fxb, opts)
+    assert len(calls) == 2
+    # differentiable solves stay on torch (gradients flow)
+    x0g = x0.clone().requires_grad_(True)
+    out = solve_pgo(x0g, factors, fixed, opts, differentiable=True)
+    out.x.sum().backward()
+    assert x0g.grad is not None and torch.isfinite(x0g.grad).all()
+    # inputs that require grad but a non-differentiable solve: numpy path, no graph
+    res2 = solve_pgo(x0g, factors, fixed, opts)
+    assert not res2.x.requires_grad
+    torch.testing.assert_close(res2.x, res.x)
+
+
+class _Custom(RangeFactor):
+    pass
+
+
+def test_unsupported_factor_falls_back():
+    x0, fixed, factors = problem(1, 4, seed=4)
+    rf = next(f for f in factors if isinstance(f, RangeFactor))
+    custom = _Custom(rf.indices[..., 0], rf.indices[..., 1], rf.measured, 0.03, rf.a, rf.b)
+    assert isinstance(custom, Factor) and not supports(x0, [custom])
+    res = solve_pgo(x0, [factors[0], custom], fixed, LMOptions(max_iterations=5))
+    ref = torch_path(x0, [factors[0], custom], fixed, LMOptions(max_iterations=5))
+    torch.testing.assert_close(res.x, ref.x)
+    assert np.isfinite(res.cost.numpy()).all()
