@@ -131,11 +131,11 @@ class SwarmEnv(ParallelEnv):
         truncated = self._step >= self.cfg.max_steps
         obs = self.observations()
         agents = self.agents
-        rewards = {a: float(res.reward[i]) for i, a in enumerate(agents)}
-        terms = {a: res.terminated for a in agents}
-        truncs = {a: truncated and not res.terminated for a in agents}
-        infos = {a: {"success": res.success, "collisions": int(state.collisions[i]), **res.metrics}
-                 for i, a in enumerate(agents)}
+        rewards = dict(zip(agents, res.reward.tolist()))
+        terms = dict.fromkeys(agents, res.terminated)
+        truncs = dict.fromkeys(agents, truncated and not res.terminated)
+        infos = {a: {"success": res.success, "collisions": c, **res.metrics}
+                 for a, c in zip(agents, state.collisions.tolist())}
         if res.terminated or truncated:
             self.agents = []
         return obs, rewards, terms, truncs, infos
@@ -147,12 +147,15 @@ class SwarmEnv(ParallelEnv):
             raise ValueError(f"actions must have one entry per live agent; missing {missing}, "
                              f"unknown {unknown}")
         dim = action_dim(self.cfg)
-        out = np.empty((len(self.agents), dim))
-        for i, a in enumerate(self.agents):
-            act = np.asarray(actions[a], dtype=float)
-            if act.shape != (dim,):
-                raise ValueError(f"action of {a} has shape {act.shape}; expected ({dim},)")
-            out[i] = act
+        try:
+            out = np.array([actions[a] for a in self.agents], dtype=float)
+        except ValueError:  # ragged shapes: fall through to the per-agent message below
+            out = np.empty((0, 0))
+        if out.shape != (len(self.agents), dim):
+            for a in self.agents:
+                shape = np.shape(actions[a])
+                if shape != (dim,):
+                    raise ValueError(f"action of {a} has shape {shape}; expected ({dim},)")
         if not np.isfinite(out).all():
             bad = [a for i, a in enumerate(self.agents) if not np.isfinite(out[i]).all()]
             raise ValueError(f"actions of {bad} contain NaN or inf; actions must be finite "
@@ -208,8 +211,10 @@ class SwarmEnv(ParallelEnv):
         nb = neighbour_features(belief, self.k, self.cfg.task.observe_range).reshape(n, -1)
         flat = np.concatenate([own, odo.velocity, odo.yaw_rate[:, None], target, extra, nb], 1)
         flat = np.clip(flat, -self.obs_bound, self.obs_bound).astype(np.float32)
-        return {a: flat[i] for i, a in enumerate(self.possible_agents) if a in self.agents} \
-            if self.agents else {}
+        if len(self.agents) == len(self.possible_agents):
+            return dict(zip(self.possible_agents, flat))
+        live = set(self.agents)
+        return {a: flat[i] for i, a in enumerate(self.possible_agents) if a in live}
 
     # ---- rendering -------------------------------------------------------------------------
     def set_render_estimate(self, xy: np.ndarray | None, yaw: np.ndarray | None = None,
