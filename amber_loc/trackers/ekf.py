@@ -169,13 +169,7 @@ class EKFTracker:
                         rejected_ranges=rejected)
 
     def _ranges_of(self, frame: MeasurementFrame, robot: int):
-        lay, r = frame.layout, frame.ranges
-        owner, slot = lay.sensor_owner, lay.sensor_slot
-        ok = r.valid & np.isfinite(r.value) & (r.rx < lay.num_anchors) & (r.tx < lay.num_sensors)
-        ok &= owner[np.minimum(r.tx, lay.num_sensors - 1)] == robot
-        tags = slot[r.tx[ok]]
-        return (lay.tag_offsets[tags], lay.anchor_positions[r.rx[ok]],
-                r.value[ok] - self.opt.bias, tags)
+        return anchor_ranges_of(frame, robot, self.opt.bias)
 
     def _predict(self, frame: MeasurementFrame, dt: float) -> None:
         if dt <= 0:
@@ -200,21 +194,13 @@ class EKFTracker:
         self.P = F @ P @ np.swapaxes(F, 1, 2) + Q
 
     def _init(self, frame: MeasurementFrame, i: int, rows) -> None:
-        offsets, anchors, ranges, tags = rows
-        lay = frame.layout
-        coplanar = anchors_coplanar(lay.anchor_positions)
-        pts, used = [], []
-        for k in np.unique(tags):
-            sel = tags == k
-            z = self.opt.ground_z + lay.tag_offsets[k, 2] if coplanar else None
-            p = robust_multilaterate(anchors[sel], ranges[sel], z, self.opt.inlier_m, self._rng)
-            if p is not None:
-                pts.append(p)
-                used.append(k)
-        if not pts:
+        _, anchors, ranges, tags = rows
+        coplanar = anchors_coplanar(frame.layout.anchor_positions)
+        fix = locate_robot(anchors, ranges, tags, frame.layout.tag_offsets, coplanar,
+                           self.opt.ground_z, self.opt.inlier_m, self._rng)
+        if fix is None:
             return
-        pose, var = _pose_from_tags(np.array(pts), lay.tag_offsets[used])
-        self.s[i], self.P[i] = pose, np.diag(var)
+        self.s[i], self.P[i] = fix[0], np.diag(fix[1])
         if coplanar:
             self.P[i, 2, 2] = 1.0
         self.alive[i] = True
@@ -260,6 +246,35 @@ def relative_ekf(opt: EKFOptions):
                                  gate_sigma=float(np.sqrt(opt.gate)), q_vel=opt.q_odom_vel,
                                  q_yaw=opt.q_odom_yaw, q_walk=opt.q_walk,
                                  q_walk_yaw=opt.q_walk_yaw))
+
+
+def anchor_ranges_of(frame: MeasurementFrame, robot: int, bias: float = 0.0):
+    """Valid tag-anchor ranges initiated by ``robot``'s tags: body offsets (K, 3), anchor
+    positions (K, 3), ranges minus ``bias`` (K,) and tag indices (K,)."""
+    lay, r = frame.layout, frame.ranges
+    owner, slot = lay.sensor_owner, lay.sensor_slot
+    ok = r.valid & np.isfinite(r.value) & (r.rx < lay.num_anchors) & (r.tx < lay.num_sensors)
+    ok &= owner[np.minimum(r.tx, lay.num_sensors - 1)] == robot
+    tags = slot[r.tx[ok]]
+    return (lay.tag_offsets[tags], lay.anchor_positions[r.rx[ok]], r.value[ok] - bias, tags)
+
+
+def locate_robot(anchors: np.ndarray, ranges: np.ndarray, tags: np.ndarray,
+                 tag_offsets: np.ndarray, coplanar: bool, ground_z: float, inlier_m: float,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+    """Pose (4,) and diagonal variance (4,) of one robot from its tag-anchor ranges (robust
+    multilateration of every tag, then :func:`_pose_from_tags`); None when no tag is fixed."""
+    pts, used = [], []
+    for k in np.unique(tags):
+        sel = tags == k
+        z = ground_z + tag_offsets[k, 2] if coplanar else None
+        p = robust_multilaterate(anchors[sel], ranges[sel], z, inlier_m, rng)
+        if p is not None:
+            pts.append(p)
+            used.append(k)
+    if not pts:
+        return None
+    return _pose_from_tags(np.array(pts), tag_offsets[used])
 
 
 def _pose_from_tags(world_tags: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -17,8 +17,8 @@ import numpy as np
 
 from amber_env.measurements import MeasurementFrame
 
-from ..problem import REF_MAP
-from .ekf import _pose_from_tags, anchors_coplanar, robust_multilaterate
+from ..problem import REF_MAP, to_reference
+from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
 
 __all__ = ["init_map_poses", "init_relative_poses", "propagate", "pair_ranges",
            "resolve_rotation", "bearing_matches", "vote_yaws"]
@@ -26,28 +26,16 @@ __all__ = ["init_map_poses", "init_relative_poses", "propagate", "pair_ranges",
 
 def init_map_poses(frame: MeasurementFrame, rng: np.random.Generator, ground_z: float = 0.0,
                    inlier_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 4) poses and (N,) bool success from tag-anchor ranges."""
-    lay, r = frame.layout, frame.ranges
-    n = lay.num_robots
-    owner, slot = lay.sensor_owner, lay.sensor_slot
-    ok = r.valid & np.isfinite(r.value) & (r.rx < lay.num_anchors) & (r.tx < lay.num_sensors)
+    """(N, 4) poses and (N,) bool success from tag-anchor ranges (:func:`~.ekf.locate_robot`)."""
+    lay = frame.layout
     coplanar = anchors_coplanar(lay.anchor_positions) if lay.num_anchors else True
-    poses, found = np.zeros((n, 4)), np.zeros(n, bool)
-    for i in range(n):
-        mine = ok & (owner[np.minimum(r.tx, lay.num_sensors - 1)] == i)
-        tags = slot[r.tx[mine]]
-        pts, used = [], []
-        for k in np.unique(tags):
-            sel = tags == k
-            z = ground_z + lay.tag_offsets[k, 2] if coplanar else None
-            p = robust_multilaterate(lay.anchor_positions[r.rx[mine][sel]],
-                                     r.value[mine][sel], z, inlier_m, rng)
-            if p is not None:
-                pts.append(p)
-                used.append(k)
-        if pts:
-            poses[i], _ = _pose_from_tags(np.array(pts), lay.tag_offsets[used])
-            found[i] = True
+    poses, found = np.zeros((lay.num_robots, 4)), np.zeros(lay.num_robots, bool)
+    for i in range(lay.num_robots):
+        _, anchors, ranges, tags = anchor_ranges_of(frame, i)
+        fix = locate_robot(anchors, ranges, tags, lay.tag_offsets, coplanar, ground_z, inlier_m,
+                           rng)
+        if fix is not None:
+            poses[i], found[i] = fix[0], True
     return poses, found
 
 
@@ -269,7 +257,6 @@ def propagate(poses: np.ndarray, cov: np.ndarray, frame: MeasurementFrame, dt: f
     cov[:, [0, 1, 2], [0, 1, 2]] += qv[:, None]
     cov[:, 3, 3] += qw
     if ref != REF_MAP:  # the frame moved with the reference robot
-        from ..problem import to_reference
         new_ref = out[ref].copy()
         out = to_reference(out, new_ref)
         cr, sr = np.cos(new_ref[3]), np.sin(new_ref[3])
