@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch
 
 from amber_env import swarm_v0
 
@@ -28,3 +29,13 @@ def frame_arrays(env):
 
 def make(**kw):
     return swarm_v0.parallel_env(**kw)
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Small tensor problems: one intra-op thread is faster and steadier on a shared box; the
+    caller's setting is restored afterwards."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

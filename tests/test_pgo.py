@@ -24,16 +24,12 @@ from amber_loc.pgo.bench import run_pgo_bench
 from amber_loc.pgo.reference import NumpyProblem
 from amber_loc.pgo.synthetic import make_range_problems
 
+from pgo_helpers import to_body, world_points
+
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small problems: one intra-op thread is faster and steadier on a shared box (restored)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 TIGHT = LMOptions(max_iterations=100, tol=1e-15, step_tol=1e-14, grad_tol=1e-12)
@@ -42,18 +38,6 @@ TAGS = torch.tensor([[0.2, 0.1, 0.05], [-0.2, -0.1, 0.0]], dtype=F64)
 
 def _unit(v):
     return v / v.norm(dim=-1, keepdim=True)
-
-
-def _world(x, off):
-    c, s = torch.cos(x[..., 3]), torch.sin(x[..., 3])
-    return x[..., :3] + torch.stack((c * off[..., 0] - s * off[..., 1],
-                                     s * off[..., 0] + c * off[..., 1], off[..., 2]), -1)
-
-
-def _to_body(x, v):
-    c, s = torch.cos(x[..., 3]), torch.sin(x[..., 3])
-    return torch.stack((c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1],
-                        v[..., 2]), -1)
 
 
 def mixed_problem(b, m, seed, loss=None, outliers=0.0):
@@ -72,7 +56,7 @@ def mixed_problem(b, m, seed, loss=None, outliers=0.0):
     x0 = torch.cat([truth[:, :1], mean], 1)
     # tag extrinsic on robot 1 with a full sqrt-information
     i1 = torch.ones(b, 1, dtype=torch.long)
-    tag = _world(truth[:, 1:2], TAGS[0].expand(b, 1, 3)) + 0.05 * n(b, 1, 3)
+    tag = world_points(truth[:, 1:2], TAGS[0].expand(b, 1, 3)) + 0.05 * n(b, 1, 3)
     point = PointFactor(i1, tag, TAGS[0].expand(b, 1, 3),
                         sqrt_info=torch.diag_embed(torch.full((b, 1, 3), 20.0, dtype=F64)))
     # ranges: all tag pairs between robots, tags of free robots to anchors
@@ -81,9 +65,9 @@ def mixed_problem(b, m, seed, loss=None, outliers=0.0):
     rows += [(r, -1, t, a) for r in range(1, m) for t in range(2) for a in range(3)]
     ri, rj, ta, tb = (torch.tensor(c).expand(b, -1) for c in zip(*rows))
     a_off, b_off = TAGS[ta], torch.where((rj >= 0)[..., None], TAGS[tb % 2], anchors[tb])
-    ends = _world(truth.gather(1, ri[..., None].expand(-1, -1, 4)), a_off)
+    ends = world_points(truth.gather(1, ri[..., None].expand(-1, -1, 4)), a_off)
     other = torch.where((rj >= 0)[..., None],
-                        _world(truth.gather(1, rj.clamp(min=0)[..., None].expand(-1, -1, 4)),
+                        world_points(truth.gather(1, rj.clamp(min=0)[..., None].expand(-1, -1, 4)),
                                b_off), b_off)
     dist = (ends - other).norm(dim=-1) + 0.03 * n(*ri.shape)
     bad = torch.rand(ri.shape, generator=g) < outliers
@@ -94,13 +78,13 @@ def mixed_problem(b, m, seed, loss=None, outliers=0.0):
     bj = torch.tensor(list(range(1, m)) + [2]).expand(b, -1)
     cam = torch.tensor([0.1, 0.0, 0.2], dtype=F64).expand(b, m, 3)
     obs = truth.gather(1, bi[..., None].expand(-1, -1, 4))
-    tgt = _world(truth.gather(1, bj[..., None].expand(-1, -1, 4)), TAGS[0].expand(b, m, 3))
-    u = _unit(_to_body(obs, tgt - _world(obs, cam)) + 0.01 * n(b, m, 3))
+    tgt = world_points(truth.gather(1, bj[..., None].expand(-1, -1, 4)), TAGS[0].expand(b, m, 3))
+    u = _unit(to_body(obs, tgt - world_points(obs, cam)) + 0.01 * n(b, m, 3))
     bearings = BearingFactor(bi, bj, u, 0.01, cam, TAGS[0].expand(b, m, 3))
     # robot 1 measures the others' positions in its body frame (mutual state)
     ki = torch.ones(b, m - 2, dtype=torch.long)
     kj = torch.arange(2, m).expand(b, -1)
-    z = _to_body(truth[:, 1:2], truth[:, 2:, :3] - truth[:, 1:2, :3]) + 0.05 * n(b, m - 2, 3)
+    z = to_body(truth[:, 1:2], truth[:, 2:, :3] - truth[:, 1:2, :3]) + 0.05 * n(b, m - 2, 3)
     rel = RelativePositionFactor(ki, kj, z, sqrt_info=torch.diag_embed(
         torch.tensor([20.0, 20.0, 10.0], dtype=F64).expand(b, m - 2, 3)))
     fixed = torch.zeros(b, m, dtype=torch.bool)

@@ -23,28 +23,13 @@ from amber_loc.pgo.factors import Factor
 from amber_loc.pgo.np_backend import solve_numpy, supports
 from amber_loc.pgo.synthetic import make_range_problems
 
+from pgo_helpers import to_body, world_points
+
 F64 = torch.float64
 TAGS = torch.tensor([[0.2, 0.1, 0.05], [-0.2, -0.1, 0.0]], dtype=F64)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
-def _world(x, off):
-    c, s = torch.cos(x[..., 3]), torch.sin(x[..., 3])
-    return x[..., :3] + torch.stack((c * off[..., 0] - s * off[..., 1],
-                                     s * off[..., 0] + c * off[..., 1], off[..., 2]), -1)
-
-
-def _to_body(x, v):
-    c, s = torch.cos(x[..., 3]), torch.sin(x[..., 3])
-    return torch.stack((c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1],
-                        v[..., 2]), -1)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def problem(b, m, seed, dtype=F64, loss=None, outliers=0.0, bearing="chordal", n_fixed=1,
@@ -69,7 +54,7 @@ def problem(b, m, seed, dtype=F64, loss=None, outliers=0.0, bearing="chordal", n
         prior = PosePrior(free.expand(b, -1), t(mean), sigma=t(sig.expand(b, kp, 4)))
     x0 = torch.cat([truth[:, :n_fixed], mean], 1)
     i1 = torch.full((b, 1), n_fixed, dtype=torch.long)
-    tag = _world(truth[:, n_fixed:n_fixed + 1], TAGS[0].expand(b, 1, 3)) + 0.05 * n(b, 1, 3)
+    tag = world_points(truth[:, n_fixed:n_fixed + 1], TAGS[0].expand(b, 1, 3)) + 0.05 * n(b, 1, 3)
     point = PointFactor(i1, t(tag), t(TAGS[0].expand(b, 1, 3)),
                         sqrt_info=t(torch.diag_embed(torch.full((b, 1, 3), 20.0, dtype=F64))))
     rows = [(r1, r2, t1, t2) for r1 in range(m) for r2 in range(r1 + 1, m)
@@ -77,9 +62,9 @@ def problem(b, m, seed, dtype=F64, loss=None, outliers=0.0, bearing="chordal", n
     rows += [(r, -1, tt, a) for r in range(m) for tt in range(2) for a in range(3)]
     ri, rj, ta, tb = (torch.tensor(c).expand(b, -1) for c in zip(*rows, strict=True))
     a_off, b_off = TAGS[ta], torch.where((rj >= 0)[..., None], TAGS[tb % 2], anchors[tb])
-    ends = _world(truth.gather(1, ri[..., None].expand(-1, -1, 4)), a_off)
+    ends = world_points(truth.gather(1, ri[..., None].expand(-1, -1, 4)), a_off)
     other = torch.where((rj >= 0)[..., None],
-                        _world(truth.gather(1, rj.clamp(min=0)[..., None].expand(-1, -1, 4)),
+                        world_points(truth.gather(1, rj.clamp(min=0)[..., None].expand(-1, -1, 4)),
                                b_off), b_off)
     dist = (ends - other).norm(dim=-1) + 0.03 * n(*ri.shape)
     bad = torch.rand(ri.shape, generator=g) < outliers
@@ -96,15 +81,15 @@ def problem(b, m, seed, dtype=F64, loss=None, outliers=0.0, bearing="chordal", n
     tgt_off = TAGS[0].expand(b, m, 3).clone()
     tgt_off[:, -1] = anchors[1]
     tgt = torch.where((bj >= 0)[..., None],
-                      _world(truth.gather(1, bj.clamp(min=0)[..., None].expand(-1, -1, 4)),
+                      world_points(truth.gather(1, bj.clamp(min=0)[..., None].expand(-1, -1, 4)),
                              tgt_off), tgt_off)
-    u = _to_body(obs, tgt - _world(obs, cam)) + 0.01 * n(b, m, 3)
+    u = to_body(obs, tgt - world_points(obs, cam)) + 0.01 * n(b, m, 3)
     bearings = BearingFactor(bi, bj, t(u), 0.01, t(cam), t(tgt_off), loss=loss,
                              residual=bearing)
     ki = torch.tensor([1] * (m - 2) + [2]).expand(b, -1)
     kj = torch.tensor(list(range(2, m)) + [-1]).expand(b, -1)
     tj = torch.cat([truth[:, 2:, :3], torch.zeros(b, 1, 3, dtype=F64)], 1)
-    z = _to_body(truth[:, ki[0]], tj - truth[:, ki[0], :3]) + 0.05 * n(b, m - 1, 3)
+    z = to_body(truth[:, ki[0]], tj - truth[:, ki[0], :3]) + 0.05 * n(b, m - 1, 3)
     rel = RelativePositionFactor(ki, kj, t(z), sigma=t(torch.tensor([0.05, 0.05, 0.1],
                                                                        dtype=F64).expand(
         b, m - 1, 3)))
