@@ -8,17 +8,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from amber_env.atomic import atomic_write_text
+
 __all__ = ["main", "build_parser"]
 
 
 def _write_json(obj: dict, path: str | None) -> None:
     text = json.dumps(obj, indent=2)
     if path:
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text(text + "\n")
-        tmp.replace(p)
+        atomic_write_text(path, text + "\n")
     print(text)
 
 

@@ -33,13 +33,14 @@ No antialiasing is used, so every element is drawn in its exact colour.
 from __future__ import annotations
 
 import os
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
+
+from .atomic import atomic_write
 
 __all__ = [
     "ANCHOR_FILL",
@@ -482,23 +483,6 @@ class _Ctx:
 # --------------------------------------------------------------------------- saving
 
 
-def _atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a temp file next to ``path``, then ``os.replace`` it."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp",
-                                    dir=target.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return target
-
-
 def _check_frame(frame: object, index: int | None = None) -> np.ndarray:
     arr = np.asarray(frame)
     where = "frame" if index is None else f"frames[{index}]"
@@ -532,10 +516,10 @@ def save_gif(frames: Sequence[np.ndarray], path: str | os.PathLike[str],
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                        duration=duration, loop=0)
 
-    return _atomic_write(path, write)
+    return atomic_write(path, write)
 
 
 def save_png(frame: np.ndarray, path: str | os.PathLike[str]) -> Path:
     """Write one ``(H, W, 3)`` uint8 frame as PNG atomically; returns the final path."""
     image = Image.fromarray(_check_frame(frame))
-    return _atomic_write(path, lambda tmp: image.save(tmp, format="PNG"))
+    return atomic_write(path, lambda tmp: image.save(tmp, format="PNG"))

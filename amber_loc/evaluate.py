@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from amber_env.atomic import atomic_write
+
 from .data.sequence import Sequence
 from .problem import REF_MAP, build_problem, to_reference
 from .trackers.base import Estimate, Tracker
@@ -188,11 +190,8 @@ def plot_errors(errors: dict[str, FrameErrors], times: np.ndarray, path: Path,
 
 def _save(fig, path: Path) -> Path:
     import matplotlib.pyplot as plt
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
     fig.tight_layout()
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    finally:
+        plt.close(fig)

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from amber_env.atomic import atomic_write_text
+
 from .crlb import sequence_crlb
 from .data.sequence import Sequence
 from .evaluate import frame_errors, markdown_table, plot_errors, plot_trajectories, run_tracker
@@ -137,10 +139,5 @@ def run_suite(cases: Seq[EvalCase], methods: Seq[str], plot_dir: Path | None = N
 
 def write_json(rows: Seq[dict[str, Any]], path: str | Path) -> Path:
     """Atomically write ``{"results": rows}`` (and the markdown table) to ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps({"results": list(rows), "table": markdown_table(rows)}, indent=2)
-                   + "\n")
-    tmp.replace(path)
-    return path
+    return atomic_write_text(path, json.dumps({"results": list(rows),
+                                               "table": markdown_table(rows)}, indent=2) + "\n")

@@ -52,7 +52,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import tempfile
 from collections import OrderedDict
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -65,6 +64,7 @@ import yaml
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
+from amber_env.atomic import atomic_write_text
 from amber_env.config import from_dict
 
 from .generator import GeneratorConfig, describe, random_scene, scene_rng, trajectory_seed
@@ -244,15 +244,7 @@ def _clean_temporaries(shard_dir: Path) -> None:
 
 
 def _write_json_atomic(obj: Mapping[str, Any], path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=1, sort_keys=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=False) + "\n")
 
 
 def read_manifest(corpus_dir: str | os.PathLike) -> dict[str, Any]:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from amber_env.atomic import atomic_write
 from amber_env.measurements import (
     BearingMeasurements,
     GroundTruth,
@@ -130,20 +130,13 @@ class Sequence:
     # ---- files -----------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         """Write ``path`` (``.npz``) atomically; no half-written file survives a crash."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                payload: dict[str, Any] = {"__name__": np.array(self.name),
-                                           "__meta__": np.array(json.dumps(self.meta)),
-                                           **self.arrays}
+        payload: dict[str, Any] = {"__name__": np.array(self.name),
+                                   "__meta__": np.array(json.dumps(self.meta)), **self.arrays}
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:  # a handle: np.savez would append ".npz" to a name
                 np.savez_compressed(fh, **payload)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, write)
 
     @staticmethod
     def load(path: str | os.PathLike) -> Sequence:
