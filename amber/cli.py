@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,7 +24,8 @@ def _write_json(obj: dict, path: str | None) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import main as demo_main
     demo_main(scenario=args.scenario, steps=args.steps, num_robots=args.robots,
-              out_dir=args.out, seed=args.seed, gif_every=args.gif_every)
+              out_dir=args.out, seed=args.seed, gif_every=args.gif_every,
+              tracker=args.tracker, policy=args.policy)
     return 0
 
 
@@ -42,6 +44,72 @@ def _cmd_bench_pgo(args: argparse.Namespace) -> int:
     res = run_pgo_bench(robots=robots, batches=batches, iterations=args.iterations,
                         repeats=args.repeats)
     _write_json(res, args.json)
+    return 0
+
+
+def _cmd_bench_matching(args: argparse.Namespace) -> int:
+    from amber_loc.matching.bench import run_matching_bench
+    res = run_matching_bench(checkpoint=args.checkpoint, quick=args.quick)
+    _write_json(res, args.json)
+    return 0
+
+
+def _cmd_bench_tracker(args: argparse.Namespace) -> int:
+    from amber_loc.bench_tracker import run_tracker_bench
+    robots = tuple(int(x) for x in args.robots.split(","))
+    res = run_tracker_bench(robots=robots, frames=args.frames, checkpoint=args.checkpoint)
+    _write_json(res, args.json)
+    return 0
+
+
+def _cmd_pretrain(args: argparse.Namespace) -> int:
+    from amber_loc.train.pretrain import PretrainConfig, pretrain
+    budgets = {"range_minutes": args.range_minutes, "egat_minutes": args.egat_minutes}
+    cfg = PretrainConfig(**{k: v for k, v in budgets.items() if v is not None})
+    t0 = time.perf_counter()
+    ckpt = pretrain(args.corpus, args.out, args.seed, cfg, resume=not args.no_resume)
+    info = ckpt["train_info"]
+    print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s (this call); chunks "
+          f"{info.get('chunks')}, elapsed {info.get('elapsed_s')}")
+    return 0
+
+
+def _finetune_sequences(args: argparse.Namespace):
+    """(fine-tuning sequence, name) of ``--scene`` or ``--real``."""
+    if bool(args.scene) == bool(args.real):
+        raise ValueError("give exactly one of --scene NAME or --real SPEC")
+    if args.scene:
+        from amber_loc.data.scenes import simulate
+        return simulate(args.scene, "finetune"), args.scene
+    from amber_loc.suite import real_cases
+    case = real_cases(args.real)[0]
+    return case.finetune, case.name
+
+
+def _cmd_finetune(args: argparse.Namespace) -> int:
+    from amber_loc.model import AnyAmberModel
+    from amber_loc.suite import calibrate
+    from amber_loc.suite_anyamber import AnyAmberMethods
+    from amber_loc.train.finetune import FinetuneConfig, finetune
+    seq, name = _finetune_sequences(args)
+    model = AnyAmberModel() if args.scratch else AnyAmberModel.from_checkpoint(args.checkpoint)
+    cfg = FinetuneConfig(rounds=args.rounds, epochs=args.epochs, seed=args.seed)
+    opts = AnyAmberMethods.options({}, calibrate(seq).bias)
+    from dataclasses import replace
+    opts = replace(opts, pgo=replace(opts.pgo, association="truth"))
+    info = finetune(model, seq, opts, cfg)
+    model.save(args.out, case=name, scratch=bool(args.scratch))
+    print(f"fine-tuned on {name} ({len(seq)} frames) in {info['seconds']:.0f} s -> {args.out}")
+    return 0
+
+
+def _cmd_experiment_curve(args: argparse.Namespace) -> int:
+    from amber_loc.experiments import finetune_curve
+    from amber_loc.train.finetune import FinetuneConfig
+    rows = finetune_curve(_split(args.scenes), [int(c) for c in _split(args.counts)],
+                          test_frames=args.max_frames, pretrained=args.checkpoint,
+                          config=FinetuneConfig(rounds=args.rounds, epochs=args.epochs))
+    _write_json({"results": rows}, args.json)
     return 0
 
 
@@ -68,8 +136,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     for spec in args.real or []:
         print(f"loading {spec}")
         cases.extend(real_cases(spec, max_frames=args.max_frames))
+    from amber_loc.suite_anyamber import AnyAmberMethods
+    anyamber = AnyAmberMethods(checkpoint=args.checkpoint, save_dir=args.save_finetuned)
     rows = run_suite(cases, _split(args.methods), plot_dir=Path(args.plots) if args.plots
-                     else None)
+                     else None, anyamber=anyamber)
     print(markdown_table(rows))
     if args.json:
         write_json(rows, args.json)
@@ -87,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", default="out/demo")
     d.add_argument("--gif-every", type=int, default=2, help="keep every k-th frame in the GIF")
+    d.add_argument("--tracker", default="anyamber",
+                   help="tracker in the loop: oracle, noisy-oracle, ekf, pgo, anyamber")
+    d.add_argument("--policy", default=None, help="SB3 zip (default: the shipped policy)")
     d.set_defaults(func=_cmd_demo)
     b = sub.add_parser("bench", help="benchmarks (JSON out)")
     bsub = b.add_subparsers(dest="bench", required=True)
@@ -103,6 +176,46 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--iterations", type=int, default=10)
     bp.add_argument("--repeats", type=int, default=5)
     bp.set_defaults(func=_cmd_bench_pgo)
+    bm = bsub.add_parser("matching", help="bearing association P/R/F1 + ms/frame (Table X)")
+    bm.add_argument("--json", default=None)
+    bm.add_argument("--quick", action="store_true", help="short sequences, 8 and 16 robots")
+    bm.add_argument("--checkpoint", default=None, help="default: the shipped matching.pt")
+    bm.set_defaults(func=_cmd_bench_matching)
+    bt = bsub.add_parser("tracker", help="AnyAmber ms per module and frame (Table IV)")
+    bt.add_argument("--json", default=None)
+    bt.add_argument("--robots", default="4,8,12,16")
+    bt.add_argument("--frames", type=int, default=40)
+    bt.add_argument("--checkpoint", default=None, help="default: the shipped pretrained one")
+    bt.set_defaults(func=_cmd_bench_tracker)
+    pt = sub.add_parser("pretrain", help="pretrain the range filter and EGAT on a corpus")
+    pt.add_argument("--corpus", required=True, help="a corpus from `amber data generate`")
+    pt.add_argument("--out", required=True)
+    pt.add_argument("--seed", type=int, default=0)
+    pt.add_argument("--range-minutes", type=float, default=None)
+    pt.add_argument("--egat-minutes", type=float, default=None)
+    pt.add_argument("--no-resume", action="store_true")
+    pt.set_defaults(func=_cmd_pretrain)
+    ft = sub.add_parser("finetune", help="fine-tune AnyAmber on ONE trajectory")
+    ft.add_argument("--scene", default=None, help="a scene of configs/scenes (its finetune split)")
+    ft.add_argument("--real", default=None, help="KIND=DIR, DIR or KIND: its first part")
+    ft.add_argument("--checkpoint", default=None, help="start from (default: shipped pretrained)")
+    ft.add_argument("--scratch", action="store_true", help="start from random weights")
+    ft.add_argument("--out", required=True)
+    ft.add_argument("--rounds", type=int, default=2)
+    ft.add_argument("--epochs", type=int, default=4)
+    ft.add_argument("--seed", type=int, default=0)
+    ft.set_defaults(func=_cmd_finetune)
+    xp = sub.add_parser("experiment", help="paper-figure experiments (JSON out)")
+    xsub = xp.add_subparsers(dest="experiment", required=True)
+    xc = xsub.add_parser("finetune-curve", help="RMSE vs fine-tuning trajectories (Fig. 2)")
+    xc.add_argument("--scenes", default="lab-los")
+    xc.add_argument("--counts", default="1,2,3,4,5")
+    xc.add_argument("--max-frames", type=int, default=300, help="test frames")
+    xc.add_argument("--checkpoint", default=None, help="pretrained (default: shipped)")
+    xc.add_argument("--rounds", type=int, default=2)
+    xc.add_argument("--epochs", type=int, default=4)
+    xc.add_argument("--json", default=None)
+    xc.set_defaults(func=_cmd_experiment_curve)
     data = sub.add_parser("data", help="datasets")
     dsub = data.add_subparsers(dest="data", required=True)
     dg = dsub.add_parser("generate", help="write the pretraining corpus (deterministic shards)")
@@ -117,7 +230,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", default=None)
     ev.add_argument("--plots", default=None, help="directory for trajectory/error PNGs")
     ev.add_argument("--max-frames", type=int, default=None, help="cap test frames per case")
+    ev.add_argument("--checkpoint", default=None,
+                    help="run this AnyAmber checkpoint as method 'anyamber' (no fine-tuning)")
+    ev.add_argument("--save-finetuned", default=None,
+                    help="directory for the models fine-tuned by the anyamber methods")
     ev.set_defaults(func=_cmd_eval)
+    from agents.cli import add_agent_commands  # train, evaluate, bench loop
+    add_agent_commands(sub, bsub)
     return p
 
 

@@ -1,8 +1,11 @@
 """The main job (``make demo`` / ``amber demo``).
 
-Runs a swarm episode with scripted controllers in a cluttered scene, prints what every sensor
-produced against the ground truth (per-sensor summary) and writes a GIF and a PNG of the run.
-Later work upgrades it to run the shipped tracker and policy.
+Runs the shipped formation policy (``agents/checkpoints/formation_oracle.zip``; scripted
+controllers when it is missing) in a cluttered scene with a tracker in the loop
+(``tracker``, default ``pgo``): every robot acts on its own tracker view. Prints what every
+sensor produced against the ground truth (per-sensor summary), the tracker's RMSE beside PGO and
+the oracle (run passively on the same frames), the task outcome, and writes a GIF and a PNG of
+the run with truth, view-0 estimates and covariance ellipses.
 """
 
 from __future__ import annotations
@@ -102,23 +105,55 @@ def _print(summary: dict[str, Any]) -> None:
             print(f"  {k:40s} {v:.4g}" if isinstance(v, float) else f"  {k:40s} {v}")
 
 
+def _policy_runner(policy: str | Path | None) -> Any:
+    """The shipped (or given) policy, or ``None`` (scripted controllers) when it is missing."""
+    from agents.evaluate import DEFAULT_POLICY, PolicyRunner
+    path = Path(policy or DEFAULT_POLICY)
+    if not path.exists():
+        if policy is not None:
+            raise ValueError(f"policy={str(policy)!r} does not exist")
+        print(f"no policy at {path}: scripted controllers drive the robots")
+        return None
+    return PolicyRunner(path)
+
+
 def main(scenario: str = "cluttered_lab", steps: int = 200, num_robots: int | None = None,
-         out_dir: str | Path = "out/demo", seed: int = 0, gif_every: int = 2) -> dict[str, Any]:
-    """Run one episode; print and return the summary; write ``demo.gif`` and ``final.png``."""
+         out_dir: str | Path = "out/demo", seed: int = 0, gif_every: int = 2,
+         tracker: str = "anyamber", policy: str | Path | None = None) -> dict[str, Any]:
+    """Run one episode of the shipped formation policy with ``tracker`` in the loop; print and
+    return the sensor summary, the RMSE of ``tracker`` beside PGO and the oracle and the task
+    outcome; write ``demo.gif`` and ``final.png`` (truth, estimates, covariance ellipses)."""
+    import torch
+
+    from agents.demo_loop import TrackerPanel, overlay_in_world
     from amber_env.geometry import world_to_body
+    from amber_loc.wrappers import LocalizationWrapper
+    torch.set_num_threads(1)
     t0 = time.perf_counter()
-    env = swarm_v0.parallel_env(scenario, num_robots=num_robots, max_steps=steps,
-                                render_mode="rgb_array")
+    runner = _policy_runner(policy)
+    task = {"neighbours": runner.k_max} if runner is not None else {}
+    base = swarm_v0.parallel_env(scenario, num_robots=num_robots, max_steps=steps,
+                                 render_mode="rgb_array", task=task)
+    env = LocalizationWrapper(base, tracker, covariance_features=bool(runner and runner.cov),
+                              seed=seed)
+    panel = TrackerPanel([t for t in ("pgo", "oracle") if t != tracker], seed=seed)
     obs, _ = env.reset(seed=seed)
+    panel.reset()
     u, log = env.unwrapped, SensorLog()
     frames: list[np.ndarray] = []
     infos: dict = {}
     collisions = 0
     while env.agents:
-        obs, _, _, _, infos = env.step(scripted_actions(u.cfg, obs))
+        acts = runner.act(obs, u.k) if runner is not None else scripted_actions(u.cfg, obs)
+        obs, _, _, _, infos = env.step(acts)
         g = u.ground_truth()
         log.add(u.measurements(), g, world_to_body(g.velocity, g.yaw))
+        panel.update(u.measurements(), g)
+        est = env.estimate
+        assert est is not None  # set by every step
+        panel.add(tracker, est, g)
         collisions += int(g.collisions.sum())
+        u.set_render_estimate(*overlay_in_world(est, g))
         if u._step % max(gif_every, 1) == 0:
             frames.append(_frame(env))
     out = Path(out_dir)
@@ -126,12 +161,17 @@ def main(scenario: str = "cluttered_lab", steps: int = 200, num_robots: int | No
     png = save_png(_frame(env), out / "final.png")
     info = next(iter(infos.values())) if infos else {}
     summary = log.summary()
+    rmse = panel.rmse()
+    summary["localization"] = {f"{name}_rmse_m": rmse[name]
+                               for name in (tracker, *[t for t in rmse if t != tracker])}
     summary["task"] = {"name": u.cfg.task.name, "robots": u.cfg.num_robots, "steps": u._step,
+                       "controller": runner.path.stem if runner is not None else "scripted",
+                       "tracker_in_loop": tracker,
                        u.task.metric: float(info.get(u.task.metric, float("nan"))),
                        "success": bool(info.get("success", False)),
                        "collision_contacts": collisions}
     print(f"AnyAmber Gym demo: scenario={scenario} robots={u.cfg.num_robots} steps={u._step} "
-          f"seed={seed}")
+          f"seed={seed} tracker={tracker}")
     _print(summary)
     print(f"wrote {gif} and {png} in {time.perf_counter() - t0:.1f} s")
     return summary

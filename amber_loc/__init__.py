@@ -1,3 +1,4 @@
-"""AnyAmber tracker and baselines (filled by later work: problem, PGO, trackers, networks)."""
+"""AnyAmber tracker and baselines: problem graph, PGO, trackers (oracle, EKF, PGO, AnyAmber),
+networks, training, evaluation, real-data loaders, and the localization wrapper."""
 
 __all__: list[str] = []

@@ -271,8 +271,8 @@ def _range_edges(frame, ref, slot_of_robot, offsets, fixed_points, range_value, 
     i = slot_of_robot[owner[side_i]]
     j = np.where(to_fixed, -1, slot_of_robot[np.maximum(owner[side_j], 0)])
     tag_a, tag_b = slot[side_i], slot[side_j]
-    b_pt = np.where(to_fixed[:, None], fixed_points[tag_b] if to_fixed.any() else 0.0,
-                    offsets[np.where(to_fixed, 0, tag_b)])
+    fixed_b = fixed_points[np.where(to_fixed, tag_b, 0)] if len(fixed_points) else 0.0
+    b_pt = np.where(to_fixed[:, None], fixed_b, offsets[np.where(to_fixed, 0, tag_b)])
     return (i, j, offsets[tag_a], b_pt, tag_a, tag_b, value[ok][keep], sigma[ok][keep],
             side_i, side_j)
 

@@ -11,7 +11,8 @@ simulated result.
 Methods: ``oracle`` (ground truth), ``ekf`` (per-robot map-frame EKF with anchors, the
 relative information-form EKF without), ``pgo`` (nearest-neighbour
 bearing association), ``pgo-truth`` (PGO with the ground-truth association: an upper bound for
-the association step).
+the association step), ``pgo-<matcher>`` (PGO with a matcher of :mod:`amber_loc.matching`:
+``handcraft@0.9``, ``gnn-win1``, ``tgnn-compact-win3``; ``pgo`` itself uses handcraft @ 0.99).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from amber_env.atomic import atomic_write_text
 from .crlb import sequence_crlb
 from .data.sequence import Sequence
 from .evaluate import frame_errors, markdown_table, plot_errors, plot_trajectories, run_tracker
+from .suite_anyamber import AnyAmberMethods, is_anyamber
 from .trackers import EKFOptions, EKFTracker, OracleTracker, PGOOptions, PGOTracker, Tracker
 
 __all__ = ["Calibration", "calibrate", "METHODS", "EvalCase", "scene_case", "real_cases",
@@ -61,6 +63,10 @@ METHODS: dict[str, tuple[MethodFactory, Callable[[Sequence], bool]]] = {
     "pgo-truth": (lambda c: PGOTracker(PGOOptions(bias=c.bias, association="truth")),
                   lambda s: bool(s.arrays["bearing_valid"].any())),
 }
+for _m in ("handcraft@0.9", "gnn-win1", "tgnn-compact-win3"):  # issue 5's matchers
+    METHODS[f"pgo-{_m}"] = ((lambda m: lambda c: PGOTracker(PGOOptions(bias=c.bias,
+                                                                       association=m)))(_m),
+                            lambda s: bool(s.arrays["bearing_valid"].any()))
 
 
 @dataclass(frozen=True)
@@ -98,31 +104,50 @@ def real_cases(spec: str, max_frames: int | None = None,
     return out
 
 
-def _run_method(method: str, case: EvalCase, cal: Calibration):
-    factory, _ = METHODS[method]
+def _factory(method: str, case: EvalCase, cal: Calibration, anyamber: Any):
+    if is_anyamber(method):
+        if anyamber is None:
+            anyamber = AnyAmberMethods()
+        return anyamber.factory(method, case, cal.bias)
+    factory = METHODS[method][0]
+    return lambda: factory(cal)
+
+
+def _applicable(method: str, seq: Sequence) -> bool:
+    return True if is_anyamber(method) else METHODS[method][1](seq)
+
+
+def _run_method(method: str, case: EvalCase, cal: Calibration, anyamber: Any = None):
+    make = _factory(method, case, cal, anyamber)
     t0 = time.perf_counter()
-    estimates = run_tracker(factory(cal), case.test)
+    estimates = run_tracker(make(), case.test)
     seconds = time.perf_counter() - t0
     return estimates, frame_errors(estimates, case.test), seconds
 
 
 def run_suite(cases: Seq[EvalCase], methods: Seq[str], plot_dir: Path | None = None,
-              crlb_every: int = 5, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+              crlb_every: int = 5, log: Callable[[str], None] = print,
+              anyamber: Any = None) -> list[dict[str, Any]]:
     """Every applicable method on every case: result rows (``scene, method, rmse_m, crlb_m,
-    frames, valid_fraction, ms_per_frame``); plots per case when ``plot_dir`` is given."""
-    unknown = [m for m in methods if m not in METHODS]
+    frames, valid_fraction, ms_per_frame``); plots per case when ``plot_dir`` is given.
+    ``anyamber``: an :class:`~amber_loc.suite_anyamber.AnyAmberMethods` for the ``anyamber*``
+    methods (default: pretrained checkpoint + fine-tuning)."""
+    unknown = [m for m in methods if m not in METHODS and not is_anyamber(m)]
     if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; allowed: {sorted(METHODS)}")
+        raise ValueError(f"unknown method(s) {unknown}; allowed: {sorted(METHODS)} and "
+                         "anyamber, anyamber-pre, anyamber-scratch, anyamber:<stages>")
+    if anyamber is None and any(is_anyamber(m) for m in methods):
+        anyamber = AnyAmberMethods(log=log)
     rows: list[dict[str, Any]] = []
     for case in cases:
         cal = calibrate(case.finetune)
         crlb = sequence_crlb(case.test, every=crlb_every)
         ests, errs = {}, {}
         for m in methods:
-            if not METHODS[m][1](case.test):
+            if not _applicable(m, case.test):
                 log(f"  {case.name}: {m} not applicable")
                 continue
-            ests[m], errs[m], sec = _run_method(m, case, cal)
+            ests[m], errs[m], sec = _run_method(m, case, cal, anyamber)
             rows.append({"scene": case.name, "method": m, "rmse_m": errs[m].rmse,
                          "crlb_m": crlb, "frames": len(case.test),
                          "valid_fraction": errs[m].valid_fraction,

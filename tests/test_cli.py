@@ -31,6 +31,7 @@ def test_demo_writes_gif_png_and_summary(tmp_path):
     assert 0.0 < summary["uwb"]["valid_fraction"] <= 1.0
     assert summary["camera"]["frames"] > 0
     assert summary["task"]["steps"] == 12
+    assert summary["task"]["tracker_in_loop"] == "anyamber"  # the shipped tracker by default
 
 
 def test_cli_reports_bad_input():

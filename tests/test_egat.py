@@ -120,7 +120,7 @@ def test_graph_from_problem_features(env_graphs):
     graphs, probs = env_graphs
     x, e = graphs[0]
     p = probs[0]
-    assert x["Ref"].shape == (1, 5) and x["Base"].shape == (p.num_base, 5)
+    assert x["Ref"].shape == (1, 5) and x["Base"].shape == (p.num_base, 18)
     assert x["Moving"].shape == (p.num_base * len(p.tag_offsets), 3)
     assert set(e) == set(EDGE_TYPES)
     for et, (ei, ea) in e.items():
@@ -132,7 +132,25 @@ def test_graph_from_problem_features(env_graphs):
         np.cos(yaw)[:, None] * t[None, :, 0] - np.sin(yaw)[:, None] * t[None, :, 1],
         np.sin(yaw)[:, None] * t[None, :, 0] + np.cos(yaw)[:, None] * t[None, :, 1],
         np.broadcast_to(t[None, :, 2], (len(yaw), len(t)))], -1)
-    np.testing.assert_allclose(x["Moving"].numpy(), world.reshape(-1, 3), atol=1e-5)
+    np.testing.assert_allclose(x["Moving_prior"].numpy(), world.reshape(-1, 3), atol=1e-5)
+    np.testing.assert_allclose(x["Base_prior"].numpy(), p.prior, atol=1e-5)
+    np.testing.assert_allclose(x["Moving"].numpy(), world.reshape(-1, 3)
+                               - np.repeat(p.prior[:, :3], len(t), 0), atol=1e-5)
+    # truth priors: every range residual is the measurement noise (small), never a position
+    res = torch.cat([ea[:, 0] for et, (_, ea) in e.items() if et[1] == "range"])
+    assert res.numel() > 0 and float(res.abs().median()) < 0.5
+    # relative features: translating a map-frame problem changes no feature but the priors
+    p, (x, e) = probs[2], graphs[2]
+    assert p.ref == REF_MAP
+    shift = np.array([50.0, -20.0, 3.0])
+    moved = dataclasses.replace(p, prior=p.prior + np.append(shift, 0.0),
+                                fixed_points=p.fixed_points + shift,
+                                range_b=p.range_b + (p.range_j < 0)[:, None] * shift)
+    x2, e2 = graph_from_problem(moved)
+    for k in ("Ref", "Fixed", "Base", "Moving"):
+        torch.testing.assert_close(x2[k], x[k], atol=2e-4, rtol=1e-4)
+    for et in e:
+        torch.testing.assert_close(e2[et][1], e[et][1], atol=2e-4, rtol=1e-4)
 
 
 def test_batched_forward_equals_per_graph(env_graphs):
@@ -193,7 +211,7 @@ def test_learning_reduces_base_position_error():
     def pos_err(out):
         return (out["base_pose"][:, :3] - truth[:, :3]).norm(dim=1).mean().item()
 
-    prior_err = (x["Base"][:, :3] - truth[:, :3]).norm(dim=1).mean().item()
+    prior_err = (x["Base_prior"][:, :3] - truth[:, :3]).norm(dim=1).mean().item()
     for _ in range(200):
         out = net(x, e)
         d = out["base_pose"] - truth
@@ -221,5 +239,7 @@ def test_config_validation():
     net = HeteroEGAT()
     with pytest.raises(ValueError, match="lacks"):
         net({}, {})
+    with pytest.raises(ValueError):
+        EGATConfig(max_position_correction=0.0)
     with pytest.raises(ValueError, match="at least one"):
         batch_graphs([])

@@ -44,9 +44,9 @@ def test_decentralized_views_are_batched_and_accurate(lab_seq):
     for e in ests[:5]:  # each view holds its own reference at the identity
         np.testing.assert_allclose(e.poses[np.arange(5), np.arange(5)], 0.0, atol=1e-9)
     errs = frame_errors(ests, lab_seq).per_frame_rmse
-    # 3 tags per robot: yaw observable; the multi-tag initialization is coarse and improves
-    assert errs[:5].mean() < 2.0 and errs[30:].mean() < 1.0
-    assert errs[-10:].mean() < 0.7 * errs[:5].mean()  # it converges from the coarse start
+    # 3 tags per robot: yaw observable; the initialization orients the MDS layout by the
+    # reference's detections and the ranges to its tags, then the solves refine it
+    assert errs[:5].mean() < 0.5 and errs[30:].mean() < 0.3
 
 
 def test_nearest_association_recovers_the_truth_from_good_poses(lab_seq):
@@ -118,3 +118,14 @@ def test_suite_rows_and_cli_eval(tmp_path):
     res = json.loads(out.read_text())["results"]
     assert {"scene", "method", "rmse_m", "crlb_m", "frames"} <= set(res[0])
     assert cli_main(["eval", "--scenarios", "square", "--methods", "bogus"]) == 2
+
+
+def test_matcher_association_plugs_into_the_tracker(lab_seq):
+    """A matcher method id is a valid association; handcraft@c is the built-in nearest."""
+    seq = lab_seq.slice(0, 15)
+    a = run_tracker(PGOTracker(PGOOptions(association="handcraft@0.95")), seq)
+    b = run_tracker(PGOTracker(PGOOptions(association="nearest", cos_threshold=0.95)), seq)
+    for ea, eb in zip(a, b):
+        np.testing.assert_allclose(ea.poses, eb.poses)
+    with pytest.raises(ValueError, match="association='bogus'.*handcraft"):
+        PGOOptions(association="bogus")

@@ -158,3 +158,17 @@ def test_batching_pads_and_preserves_each_problem():
         assert not b.range_mask[k, ne:].any()
     with pytest.raises(ValueError):
         batch_problems([])
+
+
+def test_more_tags_than_fixed_points():
+    """Map frame with one anchor and three tags per robot: indices of both kinds mix safely."""
+    from amber_loc.problem import build_problem
+
+    from helpers_sim import record
+    seq = record("open_field", steps=3, seed=0, num_robots=2, num_anchors=1, tags_per_robot=3,
+                 task="formation")
+    for t in range(len(seq)):
+        prob = build_problem(seq.frame(t), ref=-1)
+        to_fixed = prob.range_j < 0
+        np.testing.assert_allclose(prob.range_b[to_fixed], np.broadcast_to(
+            seq.layout.anchor_positions[0], prob.range_b[to_fixed].shape))

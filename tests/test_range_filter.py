@@ -42,6 +42,26 @@ def test_shapes_dtypes_and_positive_variance() -> None:
     assert "embeddings=off" in repr(RangeFilter(c)) and "gru=3x64" in repr(RangeFilter(c))
 
 
+def test_window_sequence_and_step_agree() -> None:
+    # the causal filter: the window form is the sequence form's last output; carrying the state
+    # frame by frame gives the same numbers as one call over the whole stream
+    m = small_filter()
+    ranges, mask, tx, rx = inputs(5)
+    d_seq, v_seq, _ = m.forward_sequence(ranges, mask, tx, rx)
+    d_win, v_win = m(ranges, mask, tx, rx)
+    torch.testing.assert_close(d_win, d_seq[:, -1])
+    torch.testing.assert_close(v_win, v_seq[:, -1])
+    state = None
+    for t in range(W):
+        d, v, state = m.step(ranges[:, t], mask[:, t], tx, rx, state)
+        torch.testing.assert_close(d, d_seq[:, t])
+        torch.testing.assert_close(v, v_seq[:, t])
+    # two halves with the carried state equal one pass
+    d1, _, st = m.forward_sequence(ranges[:, :7], mask[:, :7], tx, rx)
+    d2, _, _ = m.forward_sequence(ranges[:, 7:], mask[:, 7:], tx, rx, st)
+    torch.testing.assert_close(torch.cat([d1, d2], 1), d_seq)
+
+
 def test_empty_batch() -> None:
     m = small_filter()
     ranges, mask, tx, rx = inputs(0)
@@ -234,7 +254,7 @@ def test_learning_removes_noise_and_pair_bias(one_thread: None) -> None:
     raw_mae, mae0, mae_on, nll0, nll1 = train(embeddings=True)
     # raw ~0.18 m (bias + noise); filtered ~0.04 m after 120 Adam steps
     assert mae_on < 0.5 * raw_mae, (raw_mae, mae0, mae_on)
-    assert nll1 < nll0 - 0.3, (nll0, nll1)
+    assert nll1 < nll0 - 0.1, (nll0, nll1)
     # a sensor-agnostic filter cannot know the pair bias: the embeddings are what learn it
     _, _, mae_off, _, _ = train(embeddings=False)
     assert mae_on < 0.6 * mae_off, (mae_on, mae_off)

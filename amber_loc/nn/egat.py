@@ -3,18 +3,35 @@ r"""Heterogeneous edge-featured graph attention (EGAT) localization network (pap
 Plain PyTorch (``index_select`` / ``index_add_`` / segment softmax), no torch_geometric.
 
 **Graph.** Node types :data:`~amber_loc.problem.NODE_TYPES` = (Ref, Fixed, Base, Moving) and
-typed edges ``(src, rel, dst)`` of :data:`~amber_loc.problem.EDGE_TYPES`; node features
-(:data:`NODE_DIMS`, built by :func:`graph_from_problem`), all in the reference frame:
+typed edges ``(src, rel, dst)`` of :data:`~amber_loc.problem.EDGE_TYPES`. All features are in the
+reference frame and *relative to the prior*: no absolute position enters the network, so it is
+translation invariant and independent of the scene's size (the first version fed raw positions
+in metres, as the authors' code, fitted a training set and did not generalize). Node features
+(:data:`NODE_DIMS`, built by :func:`graph_from_problem`):
 
-* Ref (5): the identity pose encoded like a Base pose, ``(0, 0, 0, 1, 0)``;
-* Fixed (3): the fixed point (anchor or reference tag) position;
-* Base (5): the pose prior ``(x, y, z, cos yaw, sin yaw)`` (yaw as a point on the circle, so
-  the feature is continuous across +-pi; the paper's 7-D xyz + quaternion carries the same
-  information for a 4-DoF pose);
-* Moving (3): the tag position prior ``p + R(yaw) t`` from the base prior and tag offset ``t``.
+* Ref (5): constant ``(0, 0, 0, 1, 0)`` (the identity pose);
+* Fixed (3): ``(1, map reference, 0)``;
+* Base (18): ``(cos yaw, sin yaw)`` of the prior, ``log10`` prior standard deviations of
+  (x, y, z, yaw) from ``prior_cov``, the observability flags (x, y, z, yaw), and a
+  *Gauss-Newton hint* (:func:`gauss_newton_hint`): the block-diagonal (per robot, the others at
+  their priors) Huber-weighted Gauss-Newton step from the prior (4) and the ``log10`` of its
+  standard deviations (4);
+* Moving (3): the rotated tag offset ``R(yaw) t`` (tag prior minus base prior).
 
-Edge features (:data:`EDGE_DIMS`): ext (3) body tag offset, range (1) metres, bearing (3) unit
-vector. Raw metres, no normalization (as the authors' code).
+Edge features (:data:`EDGE_DIMS`) carry the measurement *residuals against the prior*:
+
+* ext (6): ``R t`` and ``d(R t)/d yaw = (-(R t)_y, (R t)_x, 0)``;
+* range (13): residual ``r - |p_dst - p_src|`` clipped to +-5 m, ``tanh(residual / 0.3)``, the
+  unit vector ``u = (p_dst - p_src) / |.|`` (3) of the prior geometry, both residuals times
+  ``u`` (6: a linear layer cannot form these products, and they are the direction the
+  destination should move), ``log1p`` of the prior distance / 3 and ``log10`` of the sigma;
+* bearing (10): the measured bearing rotated into the reference frame by the observer's prior
+  yaw (3), the prior-predicted unit vector (3), the lateral residual ``d (measured - predicted)``
+  clipped to +-5 m (3) and ``log1p(d) / 3`` (bearings point body centre to body centre; a Base
+  robot that sees the reference points at its origin).
+
+The priors themselves travel in ``x_dict["Base_prior"]`` (B, 4) and ``x_dict["Moving_prior"]``
+(M, 3) (no projections; :func:`batch_graphs` stacks them like node types).
 
 **Layer (eq. 8).** For one relation with source features :math:`n_j`, destination features
 :math:`n_i` and edge features :math:`e_{j,i}`, per head :math:`h`:
@@ -43,7 +60,9 @@ with the merge MLP 192 -> 64 -> 64 (one per destination type, LeakyReLU between)
 incoming edge (``|R_i| = 0``, e.g. Ref always) pass through unchanged. Averaging only over the
 relations present at the node keeps each graph's output independent of what else is batched.
 
-**Heads** (64 -> 32 -> k on the final embeddings), outputs are *corrections* of the priors:
+**Heads** (64 -> 32 -> k on the final embeddings), outputs are *corrections* of the priors,
+squashed to at most ``max_position_correction`` metres / ``max_yaw_correction`` radians
+(``c tanh(z / c)``) and zeroed on unobservable DoF (the Base observability flags):
 
 * Base: ``base_delta`` (dx, dy, dz, dyaw) with dyaw a plain angle (radians): corrections are
   small, so no wrap-around problem arises, and the pose-graph optimizer consumes (x, y, z, yaw);
@@ -69,13 +88,20 @@ from torch import Tensor, nn
 from amber_loc.problem import EDGE_TYPES, NODE_TYPES, Problem
 
 __all__ = ["segment_softmax", "EdgeGATConv", "HeteroEGATLayer", "HeteroEGAT", "EGATConfig",
-           "graph_from_problem", "batch_graphs", "relation_key", "NODE_DIMS", "EDGE_DIMS"]
+           "graph_from_problem", "batch_graphs", "relation_key", "NODE_DIMS", "EDGE_DIMS",
+           "PRIOR_KEYS", "gauss_newton_hint"]
 
 EdgeType = tuple[str, str, str]
 EdgeDict = dict[EdgeType, tuple[Tensor, Tensor]]
 
-NODE_DIMS: dict[str, int] = {"Ref": 5, "Fixed": 3, "Base": 5, "Moving": 3}
-EDGE_DIMS: dict[str, int] = {"ext": 3, "range": 1, "bearing": 3}
+NODE_DIMS: dict[str, int] = {"Ref": 5, "Fixed": 3, "Base": 18, "Moving": 3}
+EDGE_DIMS: dict[str, int] = {"ext": 6, "range": 13, "bearing": 10}
+GN_BEARING_SIGMA = 0.02
+"""Bearing standard deviation (rad) assumed by the Gauss-Newton hint feature."""
+GN_HUBER = 0.2
+"""Huber threshold (m) on range residuals in the Gauss-Newton hint feature."""
+PRIOR_KEYS = {"Base": "Base_prior", "Moving": "Moving_prior"}
+"""x_dict keys of the priors the corrections apply to (Base (B, 4), Moving (M, 3))."""
 
 
 def relation_key(edge_type: EdgeType) -> str:
@@ -296,6 +322,8 @@ class EGATConfig:
         dropout: attention dropout (0.0).
         var_min, var_max: variance range of the sigmoid clamp ([1e-4, 10]).
         correction_init_scale: scale of the correction heads' last-layer initial weights (0.01).
+        max_position_correction: bound c of the position corrections ``c tanh(z / c)`` (m).
+        max_yaw_correction: bound of the yaw correction (rad).
     Raises:
         ValueError: on non-positive sizes, dropout outside [0, 1), a negative slope or a bad
             variance range.
@@ -310,6 +338,8 @@ class EGATConfig:
     var_min: float = 1e-4
     var_max: float = 10.0
     correction_init_scale: float = 0.01
+    max_position_correction: float = 3.0
+    max_yaw_correction: float = 0.6
 
     def __post_init__(self) -> None:
         for name in ("hidden", "heads", "layers", "head_hidden"):
@@ -326,6 +356,10 @@ class EGATConfig:
         if not 0.0 <= self.correction_init_scale <= 1.0:
             raise ValueError(f"EGATConfig.correction_init_scale={self.correction_init_scale} "
                              "must be in [0, 1]")
+        for name in ("max_position_correction", "max_yaw_correction"):
+            v = getattr(self, name)
+            if not 0.0 < v < math.inf:
+                raise ValueError(f"EGATConfig.{name}={v!r} must be finite and > 0")
 
 
 def _head(hidden: int, head_hidden: int, out: int, slope: float) -> nn.Sequential:
@@ -340,8 +374,9 @@ class HeteroEGAT(nn.Module):
         config: :class:`EGATConfig` (default: paper hyperparameters).
 
     Shapes:
-        - **input:** ``x_dict`` {"Ref": (1, 5), "Fixed": (F, 3), "Base": (B, 5),
-          "Moving": (M, 3)} (see :data:`NODE_DIMS`; batched graphs just have more rows),
+        - **input:** ``x_dict`` {"Ref": (1, 5), "Fixed": (F, 3), "Base": (B, 10),
+          "Moving": (M, 3), "Base_prior": (B, 4), "Moving_prior": (M, 3)} (see
+          :data:`NODE_DIMS`; batched graphs just have more rows),
           ``edge_dict`` {(src, rel, dst): (edge_index (2, E), edge_attr (E, d_rel))}
         - **output:** {"base_delta": (B, 4), "base_pose": (B, 4), "base_var": (B, 4),
           "moving_delta": (M, 3), "moving_position": (M, 3), "moving_var": (M, 3)}
@@ -387,14 +422,24 @@ class HeteroEGAT(nn.Module):
             if x_dict[t].dim() != 2 or x_dict[t].shape[1] != NODE_DIMS[t]:
                 raise ValueError(f"x_dict[{t!r}] has shape {tuple(x_dict[t].shape)}; expected "
                                  f"(N, {NODE_DIMS[t]})")
+        for key, width in (("Base_prior", 4), ("Moving_prior", 3)):
+            if key not in x_dict:
+                raise ValueError(f"x_dict lacks {key!r} (build graphs with graph_from_problem)")
+            if x_dict[key].shape != (x_dict[key.split("_")[0]].shape[0], width):
+                raise ValueError(f"x_dict[{key!r}] has shape {tuple(x_dict[key].shape)}")
         h = {t: self.proj[t](x_dict[t]) for t in NODE_TYPES}
         for layer in self.layers:
             h = layer(h, edge_dict)
-        base, moving = x_dict["Base"], x_dict["Moving"]
-        d_base = self.base_delta(h["Base"])
-        yaw = torch.atan2(base[:, 4], base[:, 3]) + d_base[:, 3]
+        cfg = self.config
+        base, moving = x_dict["Base_prior"], x_dict["Moving_prior"]
+        observable = x_dict["Base"][:, 6:10]
+        raw = self.base_delta(h["Base"])
+        cp, cy = cfg.max_position_correction, cfg.max_yaw_correction
+        d_base = torch.cat([cp * torch.tanh(raw[:, :3] / cp), cy * torch.tanh(raw[:, 3:] / cy)],
+                           -1) * observable
+        yaw = base[:, 3] + d_base[:, 3]
         yaw = torch.atan2(torch.sin(yaw), torch.cos(yaw))
-        d_mov = self.moving_delta(h["Moving"])
+        d_mov = cp * torch.tanh(self.moving_delta(h["Moving"]) / cp)
         return {"base_delta": d_base,
                 "base_pose": torch.cat([base[:, :3] + d_base[:, :3], yaw.unsqueeze(-1)], -1),
                 "base_var": self._variance(self.base_var(h["Base"])),
@@ -407,34 +452,175 @@ class HeteroEGAT(nn.Module):
                 f"layers={c.layers})")
 
 
-def graph_from_problem(problem: Problem, dtype: torch.dtype = torch.float32
-                       ) -> tuple[dict[str, Tensor], EdgeDict]:
-    """Tensors of one :class:`~amber_loc.problem.Problem` (node features: module docstring).
+def _unit(vec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = np.linalg.norm(vec, axis=-1)
+    return vec / np.maximum(d, 1e-6)[..., None], d
 
-    Returns:
-        ``x_dict`` {type: (N_type, NODE_DIMS[type])} and ``edge_dict`` {(src, rel, dst):
-        (edge_index (2, E) long, edge_attr (E, EDGE_DIMS[rel]))} for every relation of
-        :data:`EDGE_TYPES` (possibly with E = 0).
-    """
+
+def _node_features(problem: Problem) -> dict[str, np.ndarray]:
+    """Features and priors of every node type (module docstring), float64."""
     prior = np.asarray(problem.prior, float).reshape(-1, 4)
+    b = prior.shape[0]
     c, s = np.cos(prior[:, 3]), np.sin(prior[:, 3])
     offs = np.asarray(problem.tag_offsets, float).reshape(-1, 3)
-    t = offs.shape[0]
     rot = np.stack([c[:, None] * offs[None, :, 0] - s[:, None] * offs[None, :, 1],
                     s[:, None] * offs[None, :, 0] + c[:, None] * offs[None, :, 1],
-                    np.broadcast_to(offs[None, :, 2], (prior.shape[0], t))], -1)
-    moving = (prior[:, None, :3] + rot).reshape(-1, 3)
-    x = {"Ref": np.array([[0.0, 0.0, 0.0, 1.0, 0.0]]),
-         "Fixed": np.asarray(problem.fixed_points, float).reshape(-1, 3),
-         "Base": np.column_stack([prior[:, :3], c, s]).reshape(-1, 5),
-         "Moving": moving}
-    x_dict = {k: torch.as_tensor(v, dtype=dtype) for k, v in x.items()}
+                    np.broadcast_to(offs[None, :, 2], (b, offs.shape[0]))], -1).reshape(-1, 3)
+    cov = np.asarray(problem.prior_cov, float).reshape(-1, 4, 4)
+    std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 1e-8, 1e8))
+    obs = np.asarray(problem.observable, float).reshape(-1, 4)
+    n_fixed = np.asarray(problem.fixed_points).reshape(-1, 3).shape[0]
+    fixed = np.zeros((n_fixed, 3))
+    fixed[:, 0], fixed[:, 1] = 1.0, float(problem.ref < 0)
+    step, gn_std = gauss_newton_hint(problem)
+    return {"Ref": np.array([[0.0, 0.0, 0.0, 1.0, 0.0]]), "Fixed": fixed,
+            "Base": np.column_stack([c, s, np.log10(std), obs, step,
+                                     np.log10(gn_std)]).reshape(-1, 18),
+            "Moving": rot, "Base_prior": prior,
+            "Moving_prior": (prior[:, None, :3] + rot.reshape(b, -1, 3)).reshape(-1, 3)}
+
+
+def _rotated(yaw: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.column_stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1],
+                            pts[:, 2]])
+
+
+def _add_range_terms(problem: Problem, prior: np.ndarray, h: np.ndarray, g: np.ndarray) -> None:
+    """Accumulate the block-diagonal Gauss-Newton terms of every range (Huber weighted)."""
+    i = np.asarray(problem.range_i, np.int64).reshape(-1)
+    if i.size == 0:
+        return
+    j = np.asarray(problem.range_j, np.int64).reshape(-1)
+    a = np.asarray(problem.range_a, float).reshape(-1, 3)
+    b = np.asarray(problem.range_b, float).reshape(-1, 3)
+    ra = _rotated(prior[i, 3], a)
+    to_fixed = j < 0
+    jj = np.where(to_fixed, 0, j)
+    rb = _rotated(prior[jj, 3], b)
+    p_b = np.where(to_fixed[:, None], b, prior[jj, :3] + rb)
+    u, d = _unit(prior[i, :3] + ra - p_b)
+    res = np.asarray(problem.range_value, float).reshape(-1) - d
+    sig = np.maximum(np.asarray(problem.range_sigma, float).reshape(-1), 1e-3)
+    w = np.minimum(1.0, GN_HUBER / np.maximum(np.abs(res), 1e-9)) / sig ** 2
+    jac_i = np.column_stack([u, u[:, 0] * -ra[:, 1] + u[:, 1] * ra[:, 0]])
+    jac_j = -np.column_stack([u, u[:, 0] * -rb[:, 1] + u[:, 1] * rb[:, 0]])
+    for idx, jac, sel in ((i, jac_i, np.ones_like(to_fixed)), (jj, jac_j, ~to_fixed)):
+        np.add.at(h, idx[sel], (w[sel, None, None] * jac[sel, :, None] * jac[sel, None, :]))
+        np.add.at(g, idx[sel], (w[sel] * res[sel])[:, None] * jac[sel])
+
+
+def _add_bearing_terms(problem: Problem, prior: np.ndarray, h: np.ndarray,
+                       g: np.ndarray) -> None:
+    """Each bearing as a position measurement of its target (observer at its prior)."""
+    obs = np.asarray(problem.bearing_obs, np.int64).reshape(-1)
+    tgt = np.asarray(problem.bearing_tgt, np.int64).reshape(-1)
+    sel = tgt >= 0
+    if not sel.any():
+        return
+    obs, tgt = obs[sel], tgt[sel]
+    vec = np.asarray(problem.bearing_vec, float).reshape(-1, 3)[sel]
+    o_pose = np.where((obs >= 0)[:, None], prior[np.maximum(obs, 0)], 0.0)
+    w = _rotated(o_pose[:, 3], vec)
+    u, d = _unit(prior[tgt, :3] - o_pose[:, :3])
+    proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
+    info = proj / (np.maximum(d, 0.3) * GN_BEARING_SIGMA)[:, None, None] ** 2
+    lateral = d[:, None] * (w - u)
+    np.add.at(h, (tgt, slice(0, 3), slice(0, 3)), info)
+    np.add.at(g, (tgt, slice(0, 3)), np.einsum("eij,ej->ei", info, lateral))
+
+
+def gauss_newton_hint(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """Block-diagonal (per robot, others at their priors) Gauss-Newton step from the prior.
+
+    Returns the step (B, 4) (x, y, z clipped to +-5 m, yaw to +-1 rad; zero on unobservable
+    DoF) and its standard deviations (B, 4) ``sqrt(diag((H + P^-1)^-1))``.
+    """
+    prior = np.asarray(problem.prior, float).reshape(-1, 4)
+    b = prior.shape[0]
+    h, g = np.zeros((b, 4, 4)), np.zeros((b, 4))
+    _add_range_terms(problem, prior, h, g)
+    _add_bearing_terms(problem, prior, h, g)
+    cov = np.asarray(problem.prior_cov, float).reshape(-1, 4, 4) + 1e-9 * np.eye(4)
+    obs = np.asarray(problem.observable, bool).reshape(-1, 4)
+    info = h + np.linalg.inv(cov) + np.where(obs, 0.0, 1e6)[:, :, None] * np.eye(4)[None]
+    step = np.linalg.solve(info, g[..., None])[..., 0] * obs
+    std = np.sqrt(np.clip(np.diagonal(np.linalg.inv(info), axis1=1, axis2=2), 1e-10, 1e8))
+    step = np.clip(step, [-5.0, -5.0, -5.0, -1.0], [5.0, 5.0, 5.0, 1.0])
+    return step, std
+
+
+def _range_sigmas(problem: Problem) -> dict[str, np.ndarray]:
+    """Range sigma per edge in the order of :meth:`Problem.edges` (per destination type)."""
+    sig = np.asarray(problem.range_sigma, float).reshape(-1)
+    fixed = np.asarray(problem.range_j).reshape(-1) < 0
+    return {"Fixed": sig[fixed],
+            "Moving": np.concatenate([sig[~fixed], sig[~fixed]])}
+
+
+def _range_features(value: np.ndarray, p_src: np.ndarray, p_dst: np.ndarray,
+                    sigma: np.ndarray) -> np.ndarray:
+    """(E, 13): clipped residual, tanh(residual / 0.3), unit vector src -> dst (3), the two
+    residuals times the unit vector (6: the direction the destination should move), log
+    distance, log10 sigma."""
+    u, d = _unit(p_dst - p_src)
+    res = value.reshape(-1) - d
+    rc, rt = np.clip(res, -5.0, 5.0), np.tanh(res / 0.3)
+    return np.column_stack([rc, rt, u, rc[:, None] * u, rt[:, None] * u, np.log1p(d) / 3.0,
+                            np.log10(np.maximum(sigma, 1e-4))])
+
+
+def _bearing_features(vec: np.ndarray, obs_pose: np.ndarray, tgt_pos: np.ndarray
+                      ) -> np.ndarray:
+    """(G, 10): measured bearing in the reference frame, predicted unit vector, lateral
+    residual (m, clipped) and log distance."""
+    c, s = np.cos(obs_pose[:, 3]), np.sin(obs_pose[:, 3])
+    v = np.asarray(vec, float).reshape(-1, 3)
+    w = np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]])
+    u, d = _unit(tgt_pos - obs_pose[:, :3])
+    lateral = np.clip(d[:, None] * (w - u), -5.0, 5.0)
+    return np.column_stack([w, u, lateral, np.log1p(d) / 3.0])
+
+
+def _edge_features(problem: Problem, nodes: dict[str, np.ndarray], et: EdgeType,
+                   src: np.ndarray, dst: np.ndarray, feat: np.ndarray,
+                   sig: dict[str, np.ndarray]) -> np.ndarray:
+    mov, base = nodes["Moving_prior"], nodes["Base_prior"]
+    fixed = np.asarray(problem.fixed_points, float).reshape(-1, 3)
+    rel = et[1]
+    if rel == "ext":
+        rt = nodes["Moving"][src]
+        return np.column_stack([rt, -rt[:, 1], rt[:, 0], np.zeros(len(src))])
+    if rel == "range":
+        pos = {"Moving": mov, "Fixed": fixed}
+        key = "Moving" if et == ("Moving", "range", "Moving") else "Fixed"
+        return _range_features(feat, pos[et[0]][src], pos[et[2]][dst], sig[key])
+    ref_pose = np.zeros((len(src), 4))
+    obs_pose = ref_pose if et[0] == "Ref" else base[src]
+    tgt = np.zeros((len(src), 3)) if et[2] == "Fixed" else base[dst][:, :3]
+    return _bearing_features(feat, obs_pose, tgt)
+
+
+def graph_from_problem(problem: Problem, dtype: torch.dtype = torch.float32
+                       ) -> tuple[dict[str, Tensor], EdgeDict]:
+    """Tensors of one :class:`~amber_loc.problem.Problem` (features: module docstring).
+
+    Returns:
+        ``x_dict`` {type: (N_type, NODE_DIMS[type])} plus ``"Base_prior"`` (B, 4) and
+        ``"Moving_prior"`` (B T, 3), and ``edge_dict`` {(src, rel, dst): (edge_index (2, E)
+        long, edge_attr (E, EDGE_DIMS[rel]))} for every relation of :data:`EDGE_TYPES`
+        (possibly with E = 0).
+    """
+    nodes = _node_features(problem)
+    sig = _range_sigmas(problem)
+    x_dict = {k: torch.as_tensor(v, dtype=dtype) for k, v in nodes.items()}
     edge_dict: EdgeDict = {}
     for et, (src, dst, feat) in problem.edges().items():
-        index = torch.as_tensor(np.stack([np.asarray(src, np.int64).reshape(-1),
-                                          np.asarray(dst, np.int64).reshape(-1)]))
-        attr = torch.as_tensor(np.asarray(feat, float).reshape(-1, EDGE_DIMS[et[1]]), dtype=dtype)
-        edge_dict[et] = (index, attr)
+        src = np.asarray(src, np.int64).reshape(-1)
+        dst = np.asarray(dst, np.int64).reshape(-1)
+        attr = _edge_features(problem, nodes, et, src, dst, np.asarray(feat, float), sig)
+        index = torch.as_tensor(np.stack([src, dst]))
+        edge_dict[et] = (index, torch.as_tensor(attr.reshape(-1, EDGE_DIMS[et[1]]), dtype=dtype))
     return x_dict, edge_dict
 
 

@@ -10,3 +10,7 @@ __all__ = ["Estimate", "Tracker", "UNKNOWN_VAR", "sanitize", "OracleTracker", "E
 from .pgo import PGOOptions, PGOTracker, associate_nearest, batch_factors  # noqa: E402
 
 __all__ += ["PGOTracker", "PGOOptions", "associate_nearest", "batch_factors"]
+
+from .anyamber import ABLATIONS, AnyAmberOptions, AnyAmberTracker, update_many  # noqa: E402
+
+__all__ += ["AnyAmberTracker", "AnyAmberOptions", "ABLATIONS", "update_many"]

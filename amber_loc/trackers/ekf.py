@@ -243,7 +243,8 @@ def relative_ekf(opt: EKFOptions):
     from .pgo import PGOOptions, PGOTracker
     return PGOTracker(PGOOptions(range_sigma=opt.range_sigma, bias=opt.bias, iterations=1,
                                  method="gauss_newton", robust=False,
-                                 gate_sigma=float(np.sqrt(opt.gate)), q_vel=opt.q_odom_vel,
+                                 gate_sigma=float(np.sqrt(opt.gate)), gate_frames="all",
+                                 q_vel=opt.q_odom_vel,
                                  q_yaw=opt.q_odom_yaw, q_walk=opt.q_walk,
                                  q_walk_yaw=opt.q_walk_yaw))
 

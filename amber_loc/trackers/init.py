@@ -76,11 +76,49 @@ def init_relative_poses(frame: MeasurementFrame, ref: int) -> np.ndarray:
     xy = v[:, top] * np.sqrt(np.maximum(w[top], 0.0))
     xy -= xy[ref]
     poses = np.column_stack([xy, np.zeros(n), np.zeros(n)])
-    if frame.bearings.valid[ref].any():
-        poses = resolve_rotation(poses, frame, ref, strict=False, cos_match=0.98)
-    else:
-        poses = _rotation_from_ref_tags(poses, frame, ref)
-    return _yaws_from_ref_tags(poses, frame, ref)
+    return _yaws_from_ref_tags(_orient_about_ref(poses, frame, ref), frame, ref)
+
+
+_ANGLES = np.linspace(-np.pi, np.pi, 120, endpoint=False)
+
+
+def _orient_about_ref(poses: np.ndarray, frame: MeasurementFrame, ref: int,
+                      cos_match: float = 0.98) -> np.ndarray:
+    """The rotation/reflection about the reference (MDS leaves it free) that explains most of
+    the reference's own detections, ties broken by the fit of the ranges to the reference's
+    tags (which see directions only weakly, through the tag baseline)."""
+    score = np.zeros((2, _ANGLES.size))
+    b = frame.bearings
+    vec = b.vectors[ref][b.valid[ref]]
+    if vec.shape[0]:
+        tol = float(np.arccos(cos_match))
+        det = np.arctan2(vec[:, 1], vec[:, 0])
+        az = np.arctan2(*np.delete(poses, ref, axis=0)[:, [1, 0]].T)
+        pred = np.array([1.0, -1.0])[:, None, None] * az + _ANGLES[None, :, None]
+        err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
+        score = (np.abs(err).min(-1) <= tol).sum(-1).astype(float)
+    cost = _ref_tag_cost(poses, frame, ref)
+    if not score.any() and not cost.any():
+        return poses  # nothing tells directions apart: keep the MDS orientation
+    key = -score * (1.0 + cost.max()) + cost
+    f, k = np.unravel_index(int(key.argmin()), key.shape)
+    return _transform_about_ref(poses, float(_ANGLES[k]), bool(f == 1), ref)
+
+
+def _ref_tag_cost(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:
+    """(2, A) squared misfit of the ranges to the reference's tags per flip and angle (zeros
+    for a reference without planar tag spread)."""
+    off = frame.layout.tag_offsets
+    out = np.zeros((2, _ANGLES.size))
+    if off.shape[0] < 2 or np.ptp(off[:, :2], axis=0).max() < 1e-3:
+        return out
+    mean, count = _ref_tag_ranges(frame, ref)
+    for f, flip in enumerate((False, True)):
+        for k, ang in enumerate(_ANGLES):
+            cand = _transform_about_ref(poses, float(ang), flip, ref)
+            d = np.linalg.norm(cand[:, None, :2] - off[None, :, :2], axis=-1)
+            out[f, k] = float((count * (d - mean) ** 2).sum())
+    return out
 
 
 def _ref_tag_ranges(frame: MeasurementFrame, ref: int) -> tuple[np.ndarray, np.ndarray]:
@@ -96,24 +134,6 @@ def _ref_tag_ranges(frame: MeasurementFrame, ref: int) -> tuple[np.ndarray, np.n
         np.add.at(total, (owner[a[sel]], slot[b[sel]]), val[sel])
         np.add.at(count, (owner[a[sel]], slot[b[sel]]), 1)
     return total / np.maximum(count, 1), count
-
-
-def _rotation_from_ref_tags(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:
-    """Rotation/reflection about a multi-tag reference that best fits the ranges from its
-    tags (the tag baseline makes directions weakly observable without bearings)."""
-    off = frame.layout.tag_offsets
-    if off.shape[0] < 3:
-        return poses
-    mean, count = _ref_tag_ranges(frame, ref)
-    best, best_cost = poses, np.inf
-    for flip in (False, True):
-        for ang in np.linspace(-np.pi, np.pi, 120, endpoint=False):
-            cand = _transform_about_ref(poses, float(ang), flip, ref)
-            d = np.linalg.norm(cand[:, None, :2] - off[None, :, :2], axis=-1)
-            cost = float((count * (d - mean) ** 2).sum())
-            if cost < best_cost:
-                best, best_cost = cand, cost
-    return best
 
 
 def _yaws_from_ref_tags(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:
@@ -190,6 +210,29 @@ def resolve_rotation(poses: np.ndarray, frame: MeasurementFrame, ref: int,
     if strict and (current == det.size or best <= current or best < 2):
         return poses
     return _transform_about_ref(poses, float(angles[k]), bool(f == 1), ref)
+
+
+def mirror_ambiguous(tag_offsets: np.ndarray) -> bool:
+    """All tags on the body x-axis (y = 0) with planar spread: reflecting every pose about the
+    reference's x-axis, ``(x, y, z, yaw) -> (x, -y, z, -yaw)``, preserves every range, so only
+    bearings can tell the configuration from its mirror image."""
+    off = np.asarray(tag_offsets, float)
+    return bool(np.abs(off[:, 1]).max() < 1e-3 and np.ptp(off[:, 0]) >= 1e-3)
+
+
+def resolve_mirror(poses: np.ndarray, frame: MeasurementFrame, cos_match: float = 0.97,
+                   margin: int = 2) -> tuple[np.ndarray, bool]:
+    """Poses in a robot's frame (that robot at the origin), or their reflection about its
+    x-axis when the reflection explains at least ``margin`` more detections of all robots
+    (:func:`bearing_matches`) and at least 1.5 times as many. Returns (poses, flipped)."""
+    mirrored = poses.copy()
+    mirrored[:, 1] *= -1.0
+    mirrored[:, 3] = -mirrored[:, 3]
+    now = bearing_matches(poses, frame, cos_match)
+    alt = bearing_matches(mirrored, frame, cos_match)
+    if alt >= now + margin and alt >= 1.5 * now:
+        return mirrored, True
+    return poses, False
 
 
 def bearing_matches(poses: np.ndarray, frame: MeasurementFrame, cos_match: float,

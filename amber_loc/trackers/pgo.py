@@ -16,6 +16,12 @@ solved in ONE batched Levenberg-Marquardt call):
    reflection about its reference explains the reference's own bearings clearly better (ranges
    cannot tell those apart); off by default: on the lab scenes it switched more often to a wrong
    candidate than to the right one (measured: lab-los 4.65 m with it, 2.26 m without);
+   ranges whose innovation against the prior exceeds ``gate_sigma`` predicted sigmas are dropped
+   (``gate_frames="map"``: in map-frame views only; measured on the eight scenes: tunnel-drive
+   2.03 -> 0.42 m, tunnel-fly 2.84 -> 1.05, sim-circle 0.66 -> 0.51, while gating robot-frame
+   views hurt the lab scenes, 1.80 -> 2.84 m); robot-frame views whose tags all lie on the body
+   x-axis are flipped to their mirror image when the bearings clearly prefer it
+   (``mirror_check``, :func:`~.init.resolve_mirror`);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
    whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
 """
@@ -46,12 +52,15 @@ from .base import UNKNOWN_VAR, Estimate, sanitize
 from .init import (
     init_map_poses,
     init_relative_poses,
+    mirror_ambiguous,
     propagate,
+    resolve_mirror,
     resolve_rotation,
     vote_yaws,
 )
 
-__all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread"]
+__all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread",
+           "solve_problems"]
 
 
 @contextmanager
@@ -83,18 +92,28 @@ class PGOOptions:
     divergence_cost: float = 50.0
     reinit_gap: float = 2.5
     resolve: bool = False
+    mirror_check: bool = True
     method: str = "lm"
     robust: bool = True
-    gate_sigma: float | None = None
+    gate_sigma: float | None = 4.0
+    gate_frames: str = "map"
 
     def __post_init__(self) -> None:
         if self.method not in ("lm", "gauss_newton"):
             raise ValueError(f"PGOOptions.method={self.method!r}; allowed 'lm', 'gauss_newton'")
+        if self.gate_frames not in ("map", "all"):
+            raise ValueError(f"PGOOptions.gate_frames={self.gate_frames!r}; allowed 'map' "
+                             "(gate map-frame views only), 'all'")
         if self.gate_sigma is not None and not self.gate_sigma > 0:
             raise ValueError(f"PGOOptions.gate_sigma={self.gate_sigma!r} must be > 0 or None")
         if self.association not in ("nearest", "truth", "none"):
-            raise ValueError(f"PGOOptions.association={self.association!r}; allowed "
-                             f"'nearest', 'truth', 'none'")
+            from ..matching.matcher import parse_method
+            try:
+                parse_method(self.association)
+            except ValueError as err:
+                raise ValueError(f"PGOOptions.association={self.association!r}; allowed "
+                                 f"'nearest', 'truth', 'none' or a matcher method: {err}"
+                                 ) from None
         for name in ("range_sigma", "bearing_sigma_deg", "huber_scale", "cos_threshold",
                      "divergence_cost", "reinit_gap"):
             v = getattr(self, name)
@@ -132,9 +151,12 @@ def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
     return out
 
 
-def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64):
+def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64,
+                  bias: float | None = None):
     """Initial poses (P, B+1, 4), factors and the fixed mask for a problem batch. Pose ``B`` of
-    every problem is its reference (identity, fixed)."""
+    every problem is its reference (identity, fixed). ``bias`` (default ``opt.bias``) is
+    subtracted from every range."""
+    bias = opt.bias if bias is None else bias
     t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731 - local shorthand
     p, b = batch.base_mask.shape
     ref = b
@@ -149,7 +171,7 @@ def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64):
                                        mask=torch.as_tensor(batch.base_mask))]
     huber = RobustLoss("huber", opt.huber_scale) if opt.robust else None
     factors.append(RangeFactor(torch.as_tensor(batch.range_i), torch.as_tensor(batch.range_j),
-                               t(batch.range_value - opt.bias), t(batch.range_sigma),
+                               t(batch.range_value - bias), t(batch.range_sigma),
                                a=t(batch.range_a), b=t(batch.range_b),
                                mask=torch.as_tensor(batch.range_mask), loss=huber))
     if batch.bearing_mask.any():
@@ -179,6 +201,7 @@ class PGOTracker:
         self.refs = np.zeros(0, np.int64)
         self.t_prev: float | None = None
         self._rng = np.random.default_rng(self.seed)
+        self._matchers: dict[int, object] = {}  # per view, for matcher-method associations
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -187,10 +210,20 @@ class PGOTracker:
         return np.arange(n) if self.opt.decentralized else np.array([0])
 
     def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
+        refs = self._begin(frame)
+        values = None if self.opt.gate_sigma is None else self._gated(frame)
+        problems = self._problems(frame, truth, values, self.opt.range_sigma)
+        res = self._solve(problems)
+        return Estimate(frame.time, refs.copy(), *res, {"association": self.opt.association})
+
+    def _begin(self, frame: MeasurementFrame) -> np.ndarray:
+        """Views of this frame; state resized on a layout change, re-initialized after a gap,
+        then predicted (odometry) to the frame time. Returns the view references (V,)."""
         n = frame.layout.num_robots
         refs = self._views(frame)
         if not np.array_equal(refs, self.refs) or self.poses.shape[1] != n:
             self.refs = refs
+            self._matchers = {}
             self.poses = np.zeros((refs.size, n, 4))
             self.cov = np.tile(UNKNOWN_VAR * np.eye(4), (refs.size, n, 1, 1))
             self.alive = np.zeros(refs.size, bool)
@@ -199,22 +232,37 @@ class PGOTracker:
         if dt > self.opt.reinit_gap or dt < 0:
             self.alive[:] = False
         self._predict(frame, dt)
-        problems, assoc_used = [], self.opt.association
-        for v, ref in enumerate(refs):
-            assoc = self._association(frame, v, truth)
-            values = None if self.opt.gate_sigma is None else self._gated(frame, v)
-            problems.append(build_problem(frame, ref=int(ref), association=assoc,
+        return refs
+
+    def _problems(self, frame: MeasurementFrame, truth: GroundTruth | None,
+                  values: np.ndarray | list[np.ndarray] | None,
+                  sigma: np.ndarray | float) -> list:
+        """One :class:`~amber_loc.problem.Problem` per view from the predicted state;
+        ``values`` (M,) or one (M,) array per view (NaN: dropped)."""
+        problems = []
+        for v, ref in enumerate(self.refs):
+            val = values[v] if isinstance(values, list) else values
+            problems.append(build_problem(frame, ref=int(ref),
+                                          association=self._association(frame, v, truth),
                                           prior=self.poses[v], prior_cov=self.cov[v],
                                           ref_pose=None if ref == REF_MAP else np.zeros(4),
-                                          range_sigma=self.opt.range_sigma,
-                                          range_value=values))
-        res = self._solve(problems)
-        return Estimate(frame.time, refs.copy(), *res, {"association": assoc_used})
+                                          range_sigma=sigma, range_value=val))
+        return problems
 
-    def _gated(self, frame: MeasurementFrame, v: int) -> np.ndarray:
-        """Range values with innovations beyond ``gate_sigma`` predicted sigmas set to NaN
-        (dropped): the EKF's outlier gate against the propagated prior."""
+    def _gated(self, frame: MeasurementFrame, values: np.ndarray | None = None,
+               sigma: np.ndarray | float | None = None) -> list[np.ndarray]:
+        """Per view, range ``values`` (default: measured) with innovations beyond
+        ``gate_sigma`` predicted sigmas set to NaN (dropped): the EKF's outlier gate against the
+        propagated prior."""
+        return [self._gated_view(frame, v, values, sigma) for v in range(self.refs.size)]
+
+    def _gated_view(self, frame: MeasurementFrame, v: int, values: np.ndarray | None,
+                    sigma: np.ndarray | float | None) -> np.ndarray:
         lay, r = frame.layout, frame.ranges
+        value = r.value if values is None else values
+        if self.opt.gate_frames == "map" and self.refs[v] != REF_MAP:
+            return value
+        bias = self.opt.bias if values is None else 0.0
         tags = body_to_world(self.poses[v][:, :3], self.poses[v][:, 3], lay.tag_offsets)
         pos = np.concatenate([lay.anchor_positions, tags.reshape(-1, 3)])
         var = np.concatenate([np.zeros(lay.num_anchors),
@@ -223,10 +271,11 @@ class PGOTracker:
         ok = (r.tx < lay.num_sensors) & (r.rx < lay.num_sensors)
         tx, rx = np.where(ok, r.tx, 0), np.where(ok, r.rx, 0)
         pred = np.linalg.norm(pos[tx] - pos[rx], axis=1)
-        sigma = np.sqrt(self.opt.range_sigma ** 2 + var[tx] + var[rx])
+        s0 = self.opt.range_sigma if sigma is None else sigma
+        sd = np.sqrt(np.asarray(s0) ** 2 + var[tx] + var[rx])
         assert self.opt.gate_sigma is not None
-        bad = np.abs(r.value - self.opt.bias - pred) > self.opt.gate_sigma * sigma
-        return np.where(bad & ok, np.nan, r.value)
+        bad = np.abs(value - bias - pred) > self.opt.gate_sigma * sd
+        return np.where(bad & ok, np.nan, value)
 
     def _predict(self, frame: MeasurementFrame, dt: float) -> None:
         o = self.opt
@@ -239,6 +288,9 @@ class PGOTracker:
                                                        o.q_walk_yaw)
             if ref != REF_MAP and self.alive[v] and self._single_tag(frame) and self.opt.resolve:
                 self.poses[v] = resolve_rotation(self.poses[v], frame, int(ref))
+            if ref != REF_MAP and self.alive[v] and self.opt.mirror_check \
+                    and mirror_ambiguous(frame.layout.tag_offsets):
+                self._check_mirror(frame, v)
             self._vote_uncertain_yaws(frame, v, int(ref))
 
     @staticmethod
@@ -246,6 +298,14 @@ class PGOTracker:
         """Ranges leave the rotation about the reference free (tags without planar spread)."""
         off = frame.layout.tag_offsets
         return off.shape[0] < 2 or float(np.ptp(off[:, :2], axis=0).max()) < 1e-3
+
+    def _check_mirror(self, frame: MeasurementFrame, v: int) -> None:
+        """Flip view ``v`` to its mirror image when the bearings clearly prefer it."""
+        poses, flipped = resolve_mirror(self.poses[v], frame)
+        if flipped:
+            self.poses[v] = poses
+            flip = np.diag([1.0, -1.0, 1.0, -1.0])
+            self.cov[v] = flip @ self.cov[v] @ flip
 
     def _vote_uncertain_yaws(self, frame: MeasurementFrame, v: int, ref: int) -> None:
         """Headings still unknown (variance above 0.25 rad^2) from the robots' own bearings."""
@@ -284,18 +344,30 @@ class PGOTracker:
             if truth is None:
                 raise ValueError("association='truth' needs truth=GroundTruth in update()")
             return truth.bearing_robot
-        return associate_nearest(frame, self.poses[v], self.opt.cos_threshold)
+        if mode == "nearest":
+            return associate_nearest(frame, self.poses[v], self.opt.cos_threshold)
+        return self._matcher(v).associate(frame, self.poses[v], self.cov[v], truth=truth)
 
-    def _solve(self, problems) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        batch = batch_problems(problems)
-        x0, factors, fixed = batch_factors(batch, self.opt)
-        with single_thread():  # tiny dense systems: threading only adds contention
-            out = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=self.opt.iterations,
-                                                          method=self.opt.method))  # type: ignore[arg-type]
-        x = out.x.numpy()
-        cov = out.covariance.numpy()
-        rows = batch.base_mask.sum(1) * 4 + batch.range_mask.sum(1) + 3 * batch.bearing_mask.sum(1)
-        mean_cost = 2.0 * out.cost.numpy() / np.maximum(rows, 1)
+    def _matcher(self, v: int):
+        """View ``v``'s matcher (each view matches with its own prior and keeps its own
+        window of past frames)."""
+        if v not in self._matchers:
+            from ..matching.matcher import make_matcher
+            shared = next(iter(self._matchers.values()), None)  # one network for all views
+            net = getattr(shared, "net", None)
+            self._matchers[v] = make_matcher(self.opt.association, net=net)
+        return self._matchers[v]
+
+    def _solve(self, problems, iterations: int | None = None,
+               bias: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Solve the views' problems in one batch and write the result into the state;
+        returns sanitized (poses, cov, valid) copies."""
+        return self._absorb(problems, *solve_problems(problems, self.opt, iterations, bias))
+
+    def _absorb(self, problems, x: np.ndarray, cov: np.ndarray,
+                mean_cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Write solved poses (P, B+1, 4) / covariances into the state (a view whose solve
+        diverged is re-initialized next frame); returns sanitized copies."""
         for v, prob in enumerate(problems):
             nb = prob.num_base
             ok = np.isfinite(x[v, :nb]).all() and mean_cost[v] < self.opt.divergence_cost
@@ -311,3 +383,18 @@ class PGOTracker:
         poses, cov_out, valid = sanitize(self.poses.copy(), self.cov.copy(), valid)
         self.poses[:, :, 3] = poses[:, :, 3]
         return poses, cov_out, valid
+
+
+def solve_problems(problems, opt: PGOOptions, iterations: int | None = None,
+                   bias: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One batched LM solve of ``problems``: poses (P, B+1, 4), marginal covariances and the
+    mean whitened squared residual per problem (P,) (the divergence test)."""
+    batch = batch_problems(problems)
+    x0, factors, fixed = batch_factors(batch, opt, bias=bias)
+    iters = opt.iterations if iterations is None else iterations
+    with single_thread():  # tiny dense systems: threading only adds contention
+        out = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=iters,
+                                                      method=opt.method))  # type: ignore[arg-type]
+    rows = batch.base_mask.sum(1) * 4 + batch.range_mask.sum(1) + 3 * batch.bearing_mask.sum(1)
+    mean_cost = 2.0 * out.cost.numpy() / np.maximum(rows, 1)
+    return out.x.numpy(), out.covariance.numpy(), mean_cost

@@ -1,0 +1,156 @@
+"""SB3 callbacks: a robot-count curriculum, atomic checkpoints and a training curve.
+
+:class:`CurriculumCallback` advances the :class:`~agents.vec_env.SwarmVecEnv` through robot
+counts (e.g. 2 -> 4 -> 8 -> 16) when the success rate of the last ``window`` finished episodes
+of the current stage reaches ``threshold``; the policy object and its weights are untouched and
+the slot count SB3 sees is constant. :class:`ProgressCallback` writes ``curve.csv`` (timesteps,
+wall time, mean episode return, success rate, localization RMSE, robots) once per rollout and
+saves atomic checkpoints every ``checkpoint_every`` timesteps.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+__all__ = ["CurriculumCallback", "ProgressCallback", "atomic_save"]
+
+
+def atomic_save(model: Any, path: str | Path) -> Path:
+    """``model.save`` to a temporary file in the same folder, then rename (never half a zip)."""
+    path = Path(path)
+    if path.suffix != ".zip":
+        path = path.with_suffix(".zip")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.zip")
+    model.save(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _robots(env: Any) -> int:
+    """Robots per copy of a (possibly wrapped) :class:`~agents.vec_env.SwarmVecEnv`."""
+    return int(env.robots)
+
+
+def _episode_successes(infos: list[dict[str, Any]], dones: np.ndarray, robots: int) -> list[bool]:
+    """One success flag per finished episode (the first slot of each finished copy)."""
+    return [bool(infos[s].get("is_success", False)) for s in np.nonzero(dones)[0]
+            if s % robots == 0 and "is_success" in infos[s]]
+
+
+class CurriculumCallback(BaseCallback):
+    """Advance through ``stages`` (robot counts) when the success rate passes ``threshold``."""
+
+    def __init__(self, stages: tuple[int, ...], threshold: float = 0.8, window: int = 20,
+                 verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if not stages:
+            raise ValueError("CurriculumCallback.stages must not be empty")
+        self.stages, self.threshold, self.window = tuple(stages), threshold, window
+        self.stage = 0
+        self.recent: deque[bool] = deque(maxlen=window)
+        self.history: list[dict[str, float]] = []
+
+    @property
+    def robots(self) -> int:
+        return self.stages[self.stage]
+
+    def _on_training_start(self) -> None:
+        if _robots(self.training_env) != self.robots:
+            self._switch(self.stage)
+        self.history.append({"timesteps": 0.0, "robots": float(self.robots)})
+
+    def _on_step(self) -> bool:
+        self.recent.extend(_episode_successes(self.locals["infos"], self.locals["dones"],
+                                              self.robots))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        rate = float(np.mean(self.recent)) if self.recent else 0.0
+        self.logger.record("curriculum/robots", self.robots)
+        self.logger.record("curriculum/success_rate", rate)
+        last = self.stage + 1 >= len(self.stages)
+        if last or len(self.recent) < self.window or rate < self.threshold:
+            return
+        self._switch(self.stage + 1)
+        self.history.append({"timesteps": float(self.num_timesteps), "robots": float(self.robots)})
+        if self.verbose:
+            print(f"curriculum: {self.num_timesteps} steps, success {rate:.2f} -> "
+                  f"{self.robots} robots")
+
+    def _switch(self, stage: int) -> None:
+        """Move the vec env to ``stages[stage]`` robots and restart its episodes."""
+        self.stage = stage
+        self.recent.clear()
+        env: Any = self.training_env
+        env.set_robots(self.robots)
+        self.model._last_obs = env.reset()
+        self.model._last_episode_starts = np.ones(env.num_envs, bool)
+
+
+class ProgressCallback(BaseCallback):
+    """Training curve (``curve.csv``) and atomic checkpoints under ``out_dir``."""
+
+    FIELDS = ("timesteps", "wall_s", "ep_return", "success_rate", "loc_rmse_m", "robots")
+
+    def __init__(self, out_dir: str | Path, checkpoint_every: int = 0, window: int = 50,
+                 verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.out_dir, self.checkpoint_every = Path(out_dir), checkpoint_every
+        self.returns: deque[float] = deque(maxlen=window)
+        self.success: deque[bool] = deque(maxlen=window)
+        self.loc_sq: list[float] = []
+        self.rows: list[dict[str, float]] = []
+        self._next_ckpt = checkpoint_every
+        self._t0 = 0.0
+
+    def _on_training_start(self) -> None:
+        self._t0 = time.perf_counter()
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+
+    def _on_step(self) -> bool:
+        infos, dones = self.locals["infos"], self.locals["dones"]
+        robots = _robots(self.training_env)
+        self.success.extend(_episode_successes(infos, dones, robots))
+        for s in np.nonzero(dones)[0]:
+            if "episode" in infos[s]:
+                self.returns.append(infos[s]["episode"]["r"])
+        errs = [i["loc_error_m"] for i in infos if np.isfinite(i.get("loc_error_m", np.nan))]
+        if errs:
+            self.loc_sq.append(float(np.mean(np.square(errs))))
+        if self.checkpoint_every and self.num_timesteps >= self._next_ckpt:
+            atomic_save(self.model, self.out_dir / "checkpoint.zip")
+            self._next_ckpt += self.checkpoint_every
+        return True
+
+    def _on_rollout_end(self) -> None:
+        row = {"timesteps": float(self.num_timesteps),
+               "wall_s": time.perf_counter() - self._t0,
+               "ep_return": float(np.mean(self.returns)) if self.returns else float("nan"),
+               "success_rate": float(np.mean(self.success)) if self.success else float("nan"),
+               "loc_rmse_m": float(np.sqrt(np.mean(self.loc_sq))) if self.loc_sq
+               else float("nan"),
+               "robots": float(_robots(self.training_env))}
+        self.loc_sq = []
+        self.rows.append(row)
+        self.logger.record("rollout/loc_rmse_m", row["loc_rmse_m"])
+        self._write()
+        if self.verbose:
+            print("  ".join(f"{k}={v:.4g}" for k, v in row.items()), flush=True)
+
+    def _write(self) -> None:
+        path = self.out_dir / "curve.csv"
+        tmp = path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=self.FIELDS)
+            w.writeheader()
+            w.writerows(self.rows)
+        os.replace(tmp, path)

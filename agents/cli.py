@@ -1,0 +1,94 @@
+"""The agents' subcommands of ``amber``: ``train``, ``evaluate`` and ``bench loop``.
+
+:func:`add_agent_commands` registers them on ``amber``'s parser; heavy imports (SB3, torch)
+happen only when a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+__all__ = ["add_agent_commands"]
+
+
+def _split(text: str | None) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()] if text else []
+
+
+def _write_json(obj: dict, path: str | None) -> None:
+    from amber_env.atomic import atomic_write_text
+    text = json.dumps(obj, indent=2)
+    if path:
+        atomic_write_text(path, text + "\n")
+    print(text)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .config import load_train_config
+    from .train import train
+    overrides: dict[str, Any] = {}
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.timesteps is not None:
+        overrides["total_timesteps"] = args.timesteps
+    if args.save is not None:
+        overrides["save_path"] = args.save
+    cfg = load_train_config(args.config, **overrides)
+    res = train(cfg, verbose=0 if args.quiet else 1)
+    last = res.curve[-1] if res.curve else {}
+    print(f"saved {res.path} after {res.wall_s:.1f} s; last rollout: "
+          + "  ".join(f"{k}={v:.4g}" for k, v in last.items()))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import DEFAULT_POLICY, evaluate, plot_results
+    robots = [int(x) for x in _split(args.robots)] if args.robots else None
+    res = evaluate(args.policy or DEFAULT_POLICY, _split(args.trackers), episodes=args.episodes,
+                   robots=robots, scenario=args.scenario, seed=args.seed,
+                   max_steps=args.max_steps, progress=not args.quiet)
+    if args.plots:
+        plot_results(res, args.plots)
+    _write_json(res, args.json)
+    return 0
+
+
+def _cmd_bench_loop(args: argparse.Namespace) -> int:
+    from .bench import run_loop_bench
+    res = run_loop_bench(robots=args.robots, tracker=args.tracker, seconds=args.seconds,
+                         repeats=args.repeats, scenario=args.scenario)
+    _write_json(res, args.json)
+    return 0
+
+
+def add_agent_commands(sub: Any, bench_sub: Any) -> None:
+    """Add ``train`` and ``evaluate`` to ``sub`` and ``loop`` to the ``bench`` subparsers."""
+    t = sub.add_parser("train", help="PPO, one policy shared by all robots (configs/train)")
+    t.add_argument("--config", required=True, help="YAML path or a name in configs/train/")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--timesteps", type=int, default=None, help="override total_timesteps")
+    t.add_argument("--save", default=None, help="override save_path")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_cmd_train)
+    e = sub.add_parser("evaluate", help="task success per tracker with 95%% CIs (JSON out)")
+    e.add_argument("--policy", default=None, help="SB3 zip (default: the shipped policy)")
+    e.add_argument("--trackers", default="oracle,noisy-oracle,ekf,pgo")
+    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--robots", default=None, help="comma list (default: 4)")
+    e.add_argument("--scenario", default="cluttered_lab")
+    e.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i")
+    e.add_argument("--max-steps", type=int, default=None)
+    e.add_argument("--json", default=None)
+    e.add_argument("--plots", default=None, help="directory for success PNGs")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_cmd_evaluate)
+    bl = bench_sub.add_parser("loop", help="env + LocalizationWrapper steps/s vs the plain env")
+    bl.add_argument("--json", default=None)
+    bl.add_argument("--robots", type=int, default=8)
+    bl.add_argument("--tracker", default="pgo")
+    bl.add_argument("--scenario", default="cluttered_lab")
+    bl.add_argument("--seconds", type=float, default=3.0)
+    bl.add_argument("--repeats", type=int, default=3)
+    bl.set_defaults(func=_cmd_bench_loop)

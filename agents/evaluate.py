@@ -1,0 +1,219 @@
+"""``amber evaluate``: task success of a trained policy under each tracker, with 95 % CIs.
+
+For every tracker and robot count, ``episodes`` episodes (seeds ``seed .. seed + episodes - 1``,
+the same for every tracker) run the policy deterministically on
+:class:`~amber_loc.wrappers.LocalizationWrapper` observations. Per episode: success (the task's
+success flag at the last step), return (mean over robots of the summed rewards), collisions
+(robot-contact steps summed over robots) and localization RMSE (m, over steps and agents of
+``infos[agent]["loc_error_m"]``). Reported: the success rate with a Wilson 95 % interval, and the
+means of the others with normal 95 % intervals (``mean +- 1.96 s / sqrt(n)``).
+
+Episodes run in the scenario's own length (``max_steps`` of the scenario file, 400 steps for
+``cluttered_lab``) unless ``max_steps`` is given, with the training config's other env overrides
+(read from the checkpoint's ``.json`` sidecar when present).
+
+Tracker specs: a name (``pgo``) or a name with options ``noisy-oracle:sigma_m=0.5:sigma_yaw=0.1``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from amber_env import swarm_v0
+from amber_loc.wrappers import LocalizationWrapper
+
+from .vec_env import pad_observations
+
+__all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
+           "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner"]
+
+DEFAULT_POLICY = str(Path(__file__).resolve().parent / "checkpoints" / "formation_oracle.zip")
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (``(0, 1)`` when ``n == 0``)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def mean_interval(x: np.ndarray, z: float = Z95) -> tuple[float, float, float]:
+    """Mean and normal 95 % interval of the finite values of ``x``."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    m = float(x.mean())
+    half = z * float(x.std(ddof=1)) / math.sqrt(x.size) if x.size > 1 else float("nan")
+    return m, m - half, m + half
+
+
+def parse_tracker(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"name:key=value:..."`` -> (name, kwargs); values parsed as YAML scalars."""
+    import yaml
+    name, *opts = spec.split(":")
+    kwargs: dict[str, Any] = {}
+    for o in opts:
+        if "=" not in o:
+            raise ValueError(f"tracker spec {spec!r}: option {o!r} is not key=value")
+        k, v = o.split("=", 1)
+        kwargs[k] = yaml.safe_load(v)
+    return name, kwargs
+
+
+class PolicyRunner:
+    """A loaded SB3 policy that acts for every agent of a swarm observation dict."""
+
+    def __init__(self, path: str | Path) -> None:
+        from stable_baselines3 import PPO
+        self.path = Path(path)
+        if not self.path.exists():
+            raise ValueError(f"policy checkpoint {str(path)!r} does not exist")
+        self.model = PPO.load(self.path, device="cpu")
+        fe: Any = self.model.policy.features_extractor
+        self.k_max, self.cov = int(fe.k), bool(fe.cov)
+        side = self.path.with_suffix(".json")
+        self.meta = json.loads(side.read_text()) if side.exists() else {}
+
+    def env_overrides(self) -> dict[str, Any]:
+        """The training config's env overrides without ``max_steps``."""
+        env = dict(self.meta.get("config", {}).get("env", {}))
+        env.pop("max_steps", None)
+        return env
+
+    def act(self, obs: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
+        if not obs:
+            return {}
+        x = pad_observations(np.stack(list(obs.values())), k, self.k_max, self.cov)
+        acts, _ = self.model.predict(x, deterministic=True)
+        return dict(zip(obs, acts))
+
+
+def load_policy(path: str | Path) -> PolicyRunner:
+    return PolicyRunner(path)
+
+
+def run_episode(runner: PolicyRunner, env: LocalizationWrapper, seed: int,
+                on_step: Any = None) -> dict[str, float]:
+    """One episode; returns success, return, collisions and rmse_m."""
+    obs, _ = env.reset(seed=seed)
+    k = env.unwrapped.k
+    ret, coll = 0.0, 0.0
+    sq: list[float] = []
+    info: dict[str, Any] = {}
+    while env.agents:
+        obs, rew, _, _, infos = env.step(runner.act(obs, k))
+        ret += float(np.mean(list(rew.values())))
+        coll += float(sum(i.get("collisions", 0) for i in infos.values()))
+        errs = [i["loc_error_m"] for i in infos.values() if np.isfinite(i["loc_error_m"])]
+        if errs:
+            sq.append(float(np.mean(np.square(errs))))
+        info = next(iter(infos.values()), {})
+        if on_step is not None:
+            on_step(env)
+    return {"success": float(bool(info.get("success", False))), "return": ret,
+            "collisions": coll, "rmse_m": float(np.sqrt(np.mean(sq))) if sq else float("nan")}
+
+
+def _make_env(runner: PolicyRunner, scenario: str, robots: int, spec: str, seed: int,
+              max_steps: int | None) -> LocalizationWrapper:
+    name, kw = parse_tracker(spec)
+    env_kw = runner.env_overrides()
+    task = dict(env_kw.pop("task", {}) or {})
+    task["neighbours"] = runner.k_max
+    if max_steps is not None:
+        env_kw["max_steps"] = max_steps
+    env = swarm_v0.parallel_env(scenario, num_robots=robots, task=task, **env_kw)
+    return LocalizationWrapper(env, name, covariance_features=runner.cov, seed=seed, **kw)
+
+
+def _summarize(runner: PolicyRunner, spec: str, robots: int,
+               rows: list[dict[str, float]]) -> dict[str, Any]:
+    s = np.array([r["success"] for r in rows])
+    out: dict[str, Any] = {"policy": runner.path.stem, "tracker": spec, "robots": robots,
+                           "episodes": len(rows), "success_rate": float(s.mean()),
+                           "success_ci95": list(wilson_interval(int(s.sum()), len(rows)))}
+    for key in ("return", "collisions", "rmse_m"):
+        m, lo, hi = mean_interval(np.array([r[key] for r in rows]))
+        out[key], out[f"{key}_ci95"] = m, [lo, hi]
+    return out
+
+
+def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
+             robots: list[int] | None = None, scenario: str = "cluttered_lab", seed: int = 1000,
+             max_steps: int | None = None, progress: bool = False) -> dict[str, Any]:
+    """Evaluate ``policy`` under every tracker spec and robot count; see the module doc."""
+    import torch
+    torch.set_num_threads(1)
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes!r} must be >= 1")
+    if not trackers:
+        raise ValueError("trackers must name at least one tracker")
+    runner = load_policy(policy)
+    results = []
+    for n in robots or [4]:
+        for spec in trackers:
+            t0 = time.perf_counter()
+            env = _make_env(runner, scenario, n, spec, seed, max_steps)
+            rows = [run_episode(runner, env, seed + e) for e in range(episodes)]
+            res = _summarize(runner, spec, n, rows)
+            res["wall_s"] = time.perf_counter() - t0
+            results.append(res)
+            if progress:
+                print(f"{runner.path.stem} {spec:14s} robots={n:2d} success="
+                      f"{res['success_rate']:.2f} [{res['success_ci95'][0]:.2f}, "
+                      f"{res['success_ci95'][1]:.2f}] return={res['return']:.1f} "
+                      f"rmse={res['rmse_m']:.3f} m ({res['wall_s']:.0f} s)", flush=True)
+    return {"scenario": scenario, "seed": seed, "results": results}
+
+
+def plot_results(res: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """``success_vs_tracker.png`` and, with several robot counts, ``success_vs_robots.png``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = res["results"]
+    paths = []
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    labels = [f"{r['tracker']}\n({r['robots']} robots)" for r in rows]
+    y = np.array([r["success_rate"] for r in rows])
+    err = np.abs(np.array([r["success_ci95"] for r in rows]).T - y)
+    ax.bar(range(len(rows)), y, yerr=err, capsize=4, color="tab:blue")
+    ax.set_xticks(range(len(rows)), labels, fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.set_title(f"policy {rows[0]['policy']}")
+    fig.tight_layout()
+    paths.append(out / "success_vs_tracker.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    if len({r["robots"] for r in rows}) > 1:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for tr in dict.fromkeys(r["tracker"] for r in rows):
+            sub = [r for r in rows if r["tracker"] == tr]
+            ax.errorbar([r["robots"] for r in sub], [r["success_rate"] for r in sub],
+                        yerr=np.abs(np.array([r["success_ci95"] for r in sub]).T
+                                    - [r["success_rate"] for r in sub]),
+                        marker="o", capsize=3, label=tr)
+        ax.set_xlabel("robots")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(0, 1.05)
+        ax.legend()
+        fig.tight_layout()
+        paths.append(out / "success_vs_robots.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+    return paths

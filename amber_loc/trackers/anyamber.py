@@ -1,0 +1,318 @@
+"""The AnyAmber tracker (paper Fig. 3): GRU range filter -> CPGO -> EGAT -> RPGO, every view
+batched.
+
+Per frame, every view (the map frame with anchors; otherwise every robot's own frame) in one
+batched call per stage:
+
+1. **Prior**: the last estimate propagated by odometry (the PGO tracker's prediction; first
+   frame, a gap of ``reinit_gap`` s or a diverged solve re-initializes by multilateration or
+   MDS + bearings).
+2. **Ranges**: the sensor-embedded GRU filters each range slot's last ``window`` raw values into
+   a range and a variance (:class:`~amber_loc.nn.range_stream.RangeStream`); ranges whose
+   innovation against the prior exceeds ``gate_sigma`` are dropped. Without the GRU the raw
+   ranges minus the calibrated bias are used with a fixed sigma.
+3. **Association** of the anonymous bearings (``pgo.association``: ``truth`` in training and as
+   an upper bound, ``nearest`` handcraft matcher, ``none``); the estimate's ``info`` says which.
+4. **CPGO**: ``cpgo_iterations`` LM iterations from the prior with this frame's observations:
+   a refined prior for the network.
+5. **EGAT** on the unified graph of each view (:func:`~amber_loc.nn.egat.graph_from_problem`):
+   corrections to the prior poses and their variances.
+6. **RPGO**: LM from the EGAT poses with the EGAT poses as a prior weighted by the EGAT
+   variances, plus the observations; its poses and marginal covariances are the estimate.
+
+Stages can be switched off (:data:`ABLATIONS`, the paper's Table III). No NaN leaves
+:meth:`AnyAmberTracker.update`: a non-finite network output falls back to the stage's input.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from amber_env.measurements import GroundTruth, MeasurementFrame
+
+from ..model import AnyAmberModel
+from ..nn.egat import batch_graphs, graph_from_problem
+from ..problem import Problem
+from .base import Estimate, sanitize
+from .pgo import PGOOptions, PGOTracker, single_thread, solve_problems
+
+__all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "update_many"]
+
+
+@dataclass(frozen=True)
+class AnyAmberOptions:
+    """Which stages run and how (see the module docstring).
+
+    Attributes:
+        gru, cpgo, egat, rpgo: stage switches (at least one of cpgo / egat / rpgo).
+        cpgo_iterations, rpgo_iterations: LM iterations of the two optimizers (>= 1).
+        range_sigma_floor: lower bound (m) on the GRU's range sigma in the optimizers.
+        egat_var_floor: lower bound (m^2, rad^2) on EGAT's variances in the RPGO prior.
+        egat_range_sigma: range sigma (m) written into EGAT's graph (it was pretrained with the
+            fixed 0.1 m of raw ranges; the GRU's own sigmas would be out of its training
+            distribution); ``None`` passes the GRU's sigmas through.
+        pgo: prediction, initialization, association, gating, divergence
+            (:class:`~amber_loc.trackers.pgo.PGOOptions`).
+    """
+
+    gru: bool = True
+    cpgo: bool = True
+    egat: bool = True
+    rpgo: bool = True
+    cpgo_iterations: int = 3
+    rpgo_iterations: int = 5
+    range_sigma_floor: float = 0.03
+    egat_var_floor: float = 1e-3
+    egat_range_sigma: float | None = 0.1
+    pgo: PGOOptions = field(default_factory=PGOOptions)
+
+    def __post_init__(self) -> None:
+        for name in ("gru", "cpgo", "egat", "rpgo"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"AnyAmberOptions.{name}={getattr(self, name)!r} must be a bool")
+        if not (self.cpgo or self.egat or self.rpgo):
+            raise ValueError("AnyAmberOptions: cpgo, egat and rpgo are all False; at least one "
+                             "estimation stage must run")
+        for name in ("cpgo_iterations", "rpgo_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"AnyAmberOptions.{name}={v!r} must be an int >= 1")
+        for name in ("range_sigma_floor", "egat_var_floor"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and 0 < v < float("inf")):
+                raise ValueError(f"AnyAmberOptions.{name}={v!r} must be a positive number")
+        s = self.egat_range_sigma
+        if s is not None and not (isinstance(s, int | float) and 0 < s < float("inf")):
+            raise ValueError(f"AnyAmberOptions.egat_range_sigma={s!r} must be None or > 0")
+        if not isinstance(self.pgo, PGOOptions):
+            raise ValueError(f"AnyAmberOptions.pgo must be a PGOOptions, got {type(self.pgo)}")
+
+    @property
+    def stages(self) -> str:
+        names = [n for n in ("egat", "gru", "cpgo", "rpgo") if getattr(self, n)]
+        return "+".join(names)
+
+
+ABLATIONS: dict[str, dict[str, bool]] = {  # paper Table III rows
+    "egat": {"gru": False, "cpgo": False, "egat": True, "rpgo": False},
+    "egat+cpgo+rpgo": {"gru": False, "cpgo": True, "egat": True, "rpgo": True},
+    "egat+gru+rpgo": {"gru": True, "cpgo": False, "egat": True, "rpgo": True},
+    "egat+gru+cpgo": {"gru": True, "cpgo": True, "egat": True, "rpgo": False},
+    "full": {"gru": True, "cpgo": True, "egat": True, "rpgo": True},
+}
+
+
+def egat_forward(model: AnyAmberModel, problems: list[Problem]) -> tuple[list[torch.Tensor],
+                                                                          list[torch.Tensor]]:
+    """EGAT over a list of problems in one batched graph (grad enabled if the caller's is).
+
+    Returns per problem the Base poses (B_p, 4) and variances (B_p, 4) as float32 tensors.
+    """
+    graphs = [graph_from_problem(p) for p in problems]  # (sigma override: AnyAmberTracker)
+    x, e, _ = batch_graphs(graphs)
+    out = model.egat(x, e)
+    counts = [p.num_base for p in problems]
+    return list(torch.split(out["base_pose"], counts)), list(torch.split(out["base_var"], counts))
+
+
+class AnyAmberTracker(PGOTracker):
+    """The AnyAmber tracker; see the module docstring.
+
+    Args:
+        model: an :class:`~amber_loc.model.AnyAmberModel` (default: the shipped pretrained
+            checkpoint).
+        options: :class:`AnyAmberOptions`.
+        seed: seeds the re-initialization's random restarts.
+    """
+
+    name = "anyamber"
+
+    def __init__(self, model: AnyAmberModel | None = None,
+                 options: AnyAmberOptions | None = None, seed: int = 0) -> None:
+        self.model = AnyAmberModel.from_checkpoint() if model is None else model
+        self.model.eval()
+        self.aopt = AnyAmberOptions() if options is None else options
+        self._stream = None
+        self.record = False  # keep each frame's EGAT-input problems in ``recorded`` (training)
+        self.recorded: list[Problem] = []
+        super().__init__(self.aopt.pgo, seed)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | None = None, options: AnyAmberOptions | None = None,
+                        seed: int = 0) -> AnyAmberTracker:
+        """Tracker with the weights of ``path`` (default: the shipped pretrained checkpoint)."""
+        return cls(AnyAmberModel.from_checkpoint(path), options, seed)
+
+    def reset(self) -> None:
+        super().reset()
+        if self.aopt.gru:
+            from ..nn.range_stream import RangeStream
+            self._stream = RangeStream(self.model.range_filter,
+                                       window=self.model.range_filter.config.window)
+        self.timings: dict[str, float] = {}
+
+    # -- stages ---------------------------------------------------------------------------------
+    def _ranges(self, frame: MeasurementFrame):
+        """Per-view gated range values, their sigma and the bias still to subtract."""
+        if not self.aopt.gru:
+            values = None if self.opt.gate_sigma is None else self._gated(frame)
+            return values, self.opt.range_sigma, None
+        assert self._stream is not None
+        with torch.no_grad():
+            value, sigma = self._stream.update(frame)
+        sigma = np.maximum(np.nan_to_num(sigma, nan=1.0), self.aopt.range_sigma_floor)
+        if self.opt.gate_sigma is None:
+            return value, sigma, 0.0
+        return self._gated(frame, value, sigma), sigma, 0.0
+
+    def _egat(self, problems: list[Problem]) -> list[Problem]:
+        """Problems whose prior is EGAT's output (falls back to the input where not finite)."""
+        with torch.no_grad():
+            poses, var = egat_forward(self.model, self._egat_inputs(problems))
+        out = []
+        for prob, p, s in zip(problems, poses, var):
+            p, s = p.double().numpy(), s.double().numpy()
+            if not (np.isfinite(p).all() and np.isfinite(s).all()):
+                out.append(prob)
+                continue
+            cov = np.zeros((p.shape[0], 4, 4))
+            idx = np.arange(4)
+            cov[:, idx, idx] = np.maximum(s, self.aopt.egat_var_floor)
+            out.append(replace(prob, prior=p, prior_cov=cov))
+        return out
+
+    def _egat_inputs(self, problems: list[Problem]) -> list[Problem]:
+        """The problems as EGAT reads them (range sigma fixed to ``egat_range_sigma``)."""
+        s = self.aopt.egat_range_sigma
+        if s is None:
+            return problems
+        return [replace(p, range_sigma=np.full_like(np.asarray(p.range_sigma, float), s))
+                for p in problems]
+
+    def _from_state(self, problems: list[Problem]) -> list[Problem]:
+        """Problems with the current state (after a solve) as their prior."""
+        return [replace(p, prior=self.poses[v][p.base_robots].copy(),
+                        prior_cov=self.cov[v][p.base_robots].copy())
+                for v, p in enumerate(problems)]
+
+    def _write(self, problems: list[Problem]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Take the problems' priors as the estimate (no RPGO)."""
+        for v, p in enumerate(problems):
+            self.poses[v][p.base_robots] = p.prior
+            self.cov[v][p.base_robots] = p.prior_cov
+        valid = np.repeat(self.alive[:, None], self.poses.shape[1], 1)
+        poses, cov, valid = sanitize(self.poses.copy(), self.cov.copy(), valid)
+        self.poses[:, :, 3] = poses[:, :, 3]
+        return poses, cov, valid
+
+    def _timed(self, name: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        self.timings[name] = (t1 - t0) * 1e3
+        return t1
+
+    def finetune_step(self, buffer: list[tuple[MeasurementFrame, GroundTruth]],
+                      epochs: int = 1, max_problems: int = 64, lr: float = 3e-4) -> float:
+        """One bounded online fine-tuning step of EGAT (through RPGO) on recent frames with
+        simulator ground truth (the localization wrapper's buffer); the tracker's own state is
+        untouched. Returns the RPGO pose MSE of the step (NaN with nothing to learn from)."""
+        from ..data.sequence import Sequence
+        from ..train.finetune import FinetuneConfig, finetune
+        if len(buffer) < 2 or not self.aopt.egat:
+            return float("nan")
+        frames, truths = zip(*buffer)
+        seq = Sequence.from_frames("online", list(frames), list(truths), {"kind": "online"})
+        cfg = FinetuneConfig(range_steps=0, rounds=1, epochs=epochs, max_problems=max_problems,
+                             lr=lr)
+        info = finetune(self.model, seq, replace(self.aopt, gru=self.aopt.gru), cfg,
+                        log=lambda _: None)
+        losses = [x for r in info["egat_mse"] for x in r]  # type: ignore[union-attr]
+        return float(losses[-1]) if losses else float("nan")
+
+    # -- the frame ------------------------------------------------------------------------------
+    def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
+        self.model.check_layout(frame.layout)
+        a = self.aopt
+        with single_thread():
+            t0 = time.perf_counter()
+            refs = self._begin(frame)
+            values, sigma, bias = self._ranges(frame)
+            t0 = self._timed("gru" if a.gru else "ranges", t0)
+            problems = self._problems(frame, truth, values, sigma)
+            t0 = self._timed("problem", t0)
+            res = None
+            if a.cpgo:
+                res = self._solve(problems, a.cpgo_iterations, bias)
+                problems = self._from_state(problems)
+                t0 = self._timed("cpgo", t0)
+            if self.record:
+                self.recorded = problems
+            if a.egat:
+                problems = self._egat(problems)
+                t0 = self._timed("egat", t0)
+            if a.rpgo:
+                res = self._solve(problems, a.rpgo_iterations, bias)
+                t0 = self._timed("rpgo", t0)
+            elif a.egat:
+                res = self._write(problems)
+            assert res is not None
+        info = {"association": self.opt.association, "stages": a.stages,
+                "ms": dict(self.timings)}
+        return Estimate(frame.time, refs.copy(), *res, info)
+
+
+def _split(arrays: tuple[np.ndarray, ...], counts: list[int]) -> list[tuple[np.ndarray, ...]]:
+    cuts = np.cumsum(counts)[:-1]
+    parts = [np.split(a, cuts) for a in arrays]
+    return [tuple(p[k] for p in parts) for k in range(len(counts))]
+
+
+def _solve_many(trackers, problems, iterations: int, bias) -> list:
+    counts = [len(p) for p in problems]
+    flat = [q for p in problems for q in p]
+    solved = solve_problems(flat, trackers[0].opt, iterations, bias)
+    return [tr._absorb(p, *part) for tr, p, part in zip(trackers, problems,
+                                                        _split(solved, counts))]
+
+
+def update_many(trackers: list[AnyAmberTracker],
+                frames: list[MeasurementFrame]) -> list[Estimate]:
+    """Advance several trackers (one per environment, same model and options) by one frame
+    each, with ONE batched CPGO solve, ONE EGAT call and ONE RPGO solve over all their views.
+    Equivalent to ``[t.update(f) for t, f in zip(trackers, frames)]``."""
+    if len(trackers) != len(frames):
+        raise ValueError(f"{len(trackers)} trackers but {len(frames)} frames")
+    if not trackers:
+        return []
+    first = trackers[0]
+    for t in trackers[1:]:
+        if t.model is not first.model or t.aopt != first.aopt:
+            raise ValueError("update_many needs trackers sharing one model and one options "
+                             "object; build them from the same AnyAmberModel and options")
+    a = first.aopt
+    with single_thread():
+        refs, problems, bias = [], [], None
+        for t, f in zip(trackers, frames):
+            t.model.check_layout(f.layout)
+            refs.append(t._begin(f))
+            values, sigma, bias = t._ranges(f)
+            problems.append(t._problems(f, None, values, sigma))
+        res: list = [None] * len(trackers)
+        if a.cpgo:
+            res = _solve_many(trackers, problems, a.cpgo_iterations, bias)
+            problems = [t._from_state(p) for t, p in zip(trackers, problems)]
+        if a.egat:
+            counts = [len(p) for p in problems]
+            flat = first._egat([q for p in problems for q in p])
+            cuts = np.cumsum([0, *counts])
+            problems = [flat[cuts[k]:cuts[k + 1]] for k in range(len(trackers))]
+        if a.rpgo:
+            res = _solve_many(trackers, problems, a.rpgo_iterations, bias)
+        elif a.egat:
+            res = [t._write(p) for t, p in zip(trackers, problems)]
+    info = {"association": first.opt.association, "stages": a.stages, "batched": len(frames)}
+    return [Estimate(f.time, r.copy(), *out, dict(info))
+            for f, r, out in zip(frames, refs, res)]

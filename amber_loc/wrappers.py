@@ -1,0 +1,350 @@
+"""Localization in the loop: a PettingZoo wrapper that replaces ground truth by a tracker.
+
+:class:`LocalizationWrapper` feeds each step's :class:`~amber_env.MeasurementFrame` to a tracker
+and rebuilds every agent's observation from *that agent's own view* of the swarm (decentralized:
+robot ``i`` observes the swarm as its tracker view ``estimate.view_of(i)`` sees it), through the
+env's own observation builder ``env.unwrapped.observations(belief)``. Ground truth reaches the
+tracker only for trackers that are upper bounds by design (``oracle``, ``noisy-oracle``, or a
+tracker with ``needs_truth = True``); it never reaches an observation directly.
+
+Trackers by name (:func:`get_tracker`): ``oracle``, ``noisy-oracle`` (truth plus Gaussian error
+of ``sigma_m`` / ``sigma_yaw`` per view, per robot, per step; seeded from the env's reset seed),
+``ekf``, ``pgo`` and ``anyamber`` (``amber_loc.trackers.anyamber.AnyAmberTracker.from_checkpoint``,
+resolved lazily; a clear error when that module is not installed).
+
+``infos[agent]["loc_error_m"]``: RMS position error (m, x-y-z) of the agent's view over the
+robots it estimates (its own entry excluded in robot-frame views), ``nan`` when it estimates none.
+
+Covariance features (``covariance_features=True``) append ``1 + 1 + K`` values to each
+observation: the standard deviation (m, sqrt of the position-covariance trace, clipped to
+``COV_CLIP``) of the agent's own estimate, of its leader estimate (robot 0) and of each of the K
+neighbour slots in the order the env lists them (0 for empty slots).
+
+Online fine-tuning (``finetune_every > 0``): the wrapper keeps the last ``buffer_size``
+``(frame, truth)`` pairs of simulator ground truth and every ``finetune_every`` steps calls
+``tracker.finetune_step(buffer)`` when the tracker has that method (the AnyAmber tracker does);
+each call's mean ``loc_error_m`` since the previous call and the returned loss are appended to
+:attr:`LocalizationWrapper.finetune_log` (RMSE over time).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium
+import numpy as np
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+from amber_env.belief import Belief
+from amber_env.geometry import wrap_angle
+from amber_env.measurements import GroundTruth, MeasurementFrame
+
+from .problem import REF_MAP
+from .trackers.base import Estimate, sanitize
+
+__all__ = ["LocalizationWrapper", "NoisyOracleTracker", "get_tracker", "TRACKERS",
+           "COV_CLIP", "cov_feature_count", "truth_in_views"]
+
+COV_CLIP = 10.0  # m: covariance features are clipped here (an unknown entry is 100 m)
+TRUTH_TRACKERS = ("oracle", "noisy-oracle")
+
+
+def cov_feature_count(k: int) -> int:
+    """Number of covariance features appended for ``k`` neighbour slots."""
+    return 2 + k
+
+
+class NoisyOracleTracker:
+    """Ground truth plus Gaussian error: ``sigma_m`` on x, y (and z when ``sigma_z``), and
+    ``sigma_yaw`` (rad) on yaw, drawn fresh per view, robot and step. A robot-frame view keeps
+    its own reference exact. Reseed with :meth:`seed` (the wrapper does, from the reset seed)."""
+
+    name = "noisy-oracle"
+    needs_truth = True
+
+    def __init__(self, sigma_m: float = 0.2, sigma_yaw: float = 0.05, sigma_z: float = 0.0,
+                 decentralized: bool = True, seed: int = 0) -> None:
+        for field, value in (("sigma_m", sigma_m), ("sigma_yaw", sigma_yaw),
+                             ("sigma_z", sigma_z)):
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"NoisyOracleTracker.{field}={value!r} must be >= 0")
+        self.sigma = np.array([sigma_m, sigma_m, sigma_z, sigma_yaw], float)
+        self.decentralized = decentralized
+        self._seed = int(seed)
+        self.reset()
+
+    def seed(self, seed: int) -> None:
+        """Reseed the error stream (takes effect now)."""
+        self._seed = int(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = np.random.default_rng(self._seed)
+
+    def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
+        if truth is None:
+            raise ValueError("NoisyOracleTracker.update needs truth=GroundTruth")
+        world = np.column_stack([truth.position, truth.yaw])
+        n = world.shape[0]
+        if frame.layout.num_anchors > 0:
+            refs = np.array([REF_MAP])
+        else:
+            refs = np.arange(n) if self.decentralized else np.array([0])
+        poses = truth_in_views(world, refs)
+        own = _reference_mask(refs, n)  # the reference of a robot-frame view is exact
+        noise = self._rng.normal(size=poses.shape) * self.sigma
+        noise[own] = 0.0
+        var = np.maximum(self.sigma ** 2, 1e-9)
+        cov = np.broadcast_to(np.diag(var), poses.shape[:2] + (4, 4)).copy()
+        cov[own] = 1e-9 * np.eye(4)
+        p, c, ok = sanitize(poses + noise, cov, np.ones(poses.shape[:2], bool))
+        return Estimate(frame.time, refs, p, c, ok, {"association": "truth"})
+
+
+def truth_in_views(world: np.ndarray, refs: np.ndarray) -> np.ndarray:
+    """True poses (N, 4) expressed in each view's reference: (V, N, 4) (vectorized
+    :func:`~amber_loc.problem.to_reference`)."""
+    refs = np.asarray(refs)
+    out = np.repeat(np.asarray(world, float)[None], refs.size, 0)
+    robot = refs != REF_MAP
+    if robot.any():
+        ref = world[refs[robot]]
+        c, s = np.cos(ref[:, 3])[:, None], np.sin(ref[:, 3])[:, None]
+        d = world[None, :, :3] - ref[:, None, :3]
+        out[robot, :, 0] = c * d[..., 0] + s * d[..., 1]
+        out[robot, :, 1] = -s * d[..., 0] + c * d[..., 1]
+        out[robot, :, 2] = d[..., 2]
+        out[robot, :, 3] = wrap_angle(world[None, :, 3] - ref[:, None, 3])
+    return out
+
+
+def _reference_mask(refs: np.ndarray, n: int) -> np.ndarray:
+    """(V, N) True where robot j is view v's own reference."""
+    refs = np.asarray(refs)
+    return refs[:, None] == np.arange(n)[None, :]
+
+
+def _make_anyamber(**kw: Any) -> Any:
+    try:
+        mod = importlib.import_module("amber_loc.trackers.anyamber")
+    except ImportError as err:
+        raise ValueError("tracker 'anyamber' needs amber_loc.trackers.anyamber "
+                         f"(AnyAmberTracker), which is not available here: {err}") from err
+    return mod.AnyAmberTracker.from_checkpoint(kw.pop("path", None), **kw)
+
+
+def _make_oracle(**kw: Any) -> Any:
+    from .trackers import OracleTracker
+    return OracleTracker(**kw)
+
+
+def _make_ekf(**kw: Any) -> Any:
+    from .trackers import EKFOptions, EKFTracker
+    return EKFTracker(EKFOptions(**kw))
+
+
+def _make_pgo(seed: int = 0, **kw: Any) -> Any:
+    from .trackers import PGOOptions, PGOTracker
+    return PGOTracker(PGOOptions(**kw), seed=seed)
+
+
+TRACKERS: dict[str, Callable[..., Any]] = {
+    "oracle": _make_oracle,
+    "noisy-oracle": NoisyOracleTracker,
+    "ekf": _make_ekf,
+    "pgo": _make_pgo,
+    "anyamber": _make_anyamber,
+}
+
+
+def get_tracker(name: str, **kwargs: Any) -> Any:
+    """A tracker by name (see :data:`TRACKERS`); keyword arguments go to its options."""
+    if name not in TRACKERS:
+        raise ValueError(f"tracker={name!r}; allowed: {sorted(TRACKERS)}")
+    try:
+        return TRACKERS[name](**kwargs)
+    except TypeError as err:
+        raise ValueError(f"tracker {name!r}: bad options {sorted(kwargs)}: {err}") from err
+
+
+def _reseed(tracker: Any, seed: int) -> None:
+    """Give a tracker a new seed before its reset, whichever way it accepts one."""
+    attr = getattr(tracker, "seed", None)
+    if callable(attr):
+        attr(seed)
+    elif isinstance(attr, int | np.integer):
+        tracker.seed = seed
+
+
+class LocalizationWrapper(BaseParallelWrapper):
+    """Runs a tracker in the loop and rebuilds observations from each agent's own view.
+
+    Args:
+        env: a ``swarm_v0`` parallel env (or a wrapper around one).
+        tracker: a name of :data:`TRACKERS` or a tracker object (``reset``, ``update``).
+        covariance_features: append ``2 + K`` covariance features (see module docstring).
+        seed: seeds the tracker streams when ``reset`` is called without a seed.
+        finetune_every: steps between ``tracker.finetune_step(buffer)`` calls (0: never).
+        buffer_size: recent ``(frame, truth)`` pairs kept for fine-tuning.
+        **tracker_kwargs: options of the named tracker.
+    """
+
+    def __init__(self, env: Any, tracker: str | Any = "pgo", covariance_features: bool = False,
+                 seed: int | None = None, finetune_every: int = 0, buffer_size: int = 64,
+                 **tracker_kwargs: Any) -> None:
+        super().__init__(env)
+        if isinstance(tracker, str):
+            self.tracker_name = tracker
+            self.tracker = get_tracker(tracker, **tracker_kwargs)
+        else:
+            if tracker_kwargs:
+                raise ValueError("tracker_kwargs need a tracker name, not an object")
+            if not (hasattr(tracker, "reset") and hasattr(tracker, "update")):
+                raise TypeError(f"tracker={tracker!r} must be a name {sorted(TRACKERS)} or an "
+                                "object with reset() and update(frame, truth)")
+            self.tracker_name = str(getattr(tracker, "name", type(tracker).__name__))
+            self.tracker = tracker
+        if not isinstance(finetune_every, int) or finetune_every < 0:
+            raise ValueError(f"finetune_every={finetune_every!r} must be an int >= 0")
+        if not isinstance(buffer_size, int) or buffer_size < 1:
+            raise ValueError(f"buffer_size={buffer_size!r} must be an int >= 1")
+        self.covariance_features = bool(covariance_features)
+        self.finetune_every = finetune_every
+        self.buffer: deque[tuple[MeasurementFrame, GroundTruth]] = deque(maxlen=buffer_size)
+        self.finetune_log: list[dict[str, float]] = []
+        self._err_since: list[float] = []
+        self._steps = 0
+        self._seed_rng = np.random.default_rng(seed)
+        self.estimate: Estimate | None = None
+        self._spaces = self._build_spaces()
+
+    # ---- spaces ---------------------------------------------------------------------------
+    def _build_spaces(self) -> dict[str, gymnasium.spaces.Box]:
+        u = self.env.unwrapped
+        if not self.covariance_features:
+            return {a: self.env.observation_space(a) for a in u.possible_agents}
+        base = self.env.observation_space(u.possible_agents[0])
+        extra = cov_feature_count(u.k)
+        low = np.concatenate([base.low, np.zeros(extra, np.float32)])
+        high = np.concatenate([base.high, np.full(extra, COV_CLIP, np.float32)])
+        space = gymnasium.spaces.Box(low, high, dtype=np.float32)
+        return {a: space for a in u.possible_agents}
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._spaces[agent]
+
+    @property
+    def needs_truth(self) -> bool:
+        return self.tracker_name in TRUTH_TRACKERS or bool(getattr(self.tracker, "needs_truth",
+                                                                   False))
+
+    # ---- API ------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        tseed = int(seed) if seed is not None else int(self._seed_rng.integers(2**31))
+        _reseed(self.tracker, tseed)
+        self.tracker.reset()
+        self.buffer.clear()
+        obs, err = self._localize(list(obs))
+        for a in infos:
+            infos[a] = {**infos[a], "loc_error_m": err[a]}
+        return obs, infos
+
+    def step(self, actions: dict[str, Any]):
+        obs, rew, term, trunc, infos = self.env.step(actions)
+        obs, err = self._localize(list(obs))
+        for a in infos:
+            infos[a] = {**infos[a], "loc_error_m": err[a]}
+        self._steps += 1
+        self._maybe_finetune(err)
+        return obs, rew, term, trunc, infos
+
+    # ---- localization ---------------------------------------------------------------------
+    def _localize(self, keys: list[str]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        u = self.env.unwrapped
+        frame, truth = u.measurements(), u.ground_truth()
+        if self.finetune_every:
+            self.buffer.append((frame, truth))
+        est = self.tracker.update(frame, truth if self.needs_truth else None)
+        self.estimate = est
+        views = np.array([est.view_of(i) for i in range(u.cfg.num_robots)])
+        belief = Belief(est.poses[views, :, :3], est.poses[views, :, 3], est.valid[views])
+        flat = self._observe(belief)
+        if self.covariance_features:
+            flat = np.concatenate([flat, self._cov_features(est, views, belief)], 1)
+        errors = self._errors(est, truth)[views]
+        idx = {a: i for i, a in enumerate(u.possible_agents)}
+        obs = {a: flat[idx[a]] for a in keys}
+        return obs, {a: float(errors[i]) for a, i in idx.items()}
+
+    def _observe(self, belief: Belief) -> np.ndarray:
+        """(N, D) observations of every robot from ``belief`` (also after the last step)."""
+        u = self.env.unwrapped
+        live = u.agents
+        u.agents = list(u.possible_agents)
+        try:
+            obs = u.observations(belief)
+        finally:
+            u.agents = live
+        return np.stack([obs[a] for a in u.possible_agents])
+
+    def _cov_features(self, est: Estimate, views: np.ndarray, belief: Belief) -> np.ndarray:
+        u = self.env.unwrapped
+        n, k = u.cfg.num_robots, u.k
+        std = np.sqrt(np.trace(est.cov[views][..., :3, :3], axis1=-2, axis2=-1))
+        std = np.clip(np.where(belief.valid, std, COV_CLIP), 0.0, COV_CLIP)  # (N, N)
+        rows = np.arange(n)
+        out = np.zeros((n, cov_feature_count(k)), np.float32)
+        out[:, 0], out[:, 1] = std[rows, rows], std[:, 0]
+        if k:
+            order, present = _neighbour_order(belief, k, u.cfg.task.observe_range)
+            out[:, 2:] = np.where(present, std[rows[:, None], order], 0.0)
+        return out
+
+    def _errors(self, est: Estimate, truth: GroundTruth) -> np.ndarray:
+        """(V,) RMS position error of each view over the robots it estimates."""
+        world = np.column_stack([truth.position, truth.yaw])
+        true = truth_in_views(world, est.refs)
+        sq = ((est.poses[..., :3] - true[..., :3]) ** 2).sum(-1)
+        mask = est.valid & ~_reference_mask(est.refs, est.valid.shape[1])
+        cnt = mask.sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(cnt > 0, np.sqrt((sq * mask).sum(1) / np.maximum(cnt, 1)), np.nan)
+
+    # ---- online fine-tuning ---------------------------------------------------------------
+    def _maybe_finetune(self, err: dict[str, float]) -> None:
+        if not self.finetune_every:
+            return
+        vals = [e for e in err.values() if np.isfinite(e)]
+        if vals:
+            self._err_since.append(float(np.sqrt(np.mean(np.square(vals)))))
+        step = getattr(self.tracker, "finetune_step", None)
+        if step is None or self._steps % self.finetune_every:
+            return
+        loss = step(list(self.buffer))
+        rmse = float(np.mean(self._err_since)) if self._err_since else float("nan")
+        self.finetune_log.append({"step": float(self._steps), "rmse_m": rmse,
+                                  "loss": float(loss) if loss is not None else float("nan")})
+        self._err_since = []
+
+
+def _neighbour_order(belief: Belief, k: int, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """The robot index and presence of each neighbour slot, as
+    :func:`amber_env.belief.neighbour_features` orders them: (N, k) each."""
+    n = belief.position.shape[0]
+    own_p, _ = belief.own()
+    rel = belief.position - own_p[:, None, :]
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel))
+    usable = belief.valid & (dist <= max_range)
+    np.fill_diagonal(usable, False)
+    kk = min(k, n - 1)
+    order = np.argsort(np.where(usable, dist, np.inf), axis=1, kind="stable")[:, :kk]
+    present = np.take_along_axis(usable, order, 1)
+    if kk < k:
+        pad = np.zeros((n, k - kk), bool)
+        order = np.concatenate([order, np.zeros((n, k - kk), int)], 1)
+        present = np.concatenate([present, pad], 1)
+    return order, present

@@ -1,0 +1,166 @@
+"""agents: the slot VecEnv, the set extractor, PPO learning, seeding, curriculum, checkpoints,
+evaluation and the CLI at tiny sizes."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from agents.callbacks import CurriculumCallback, atomic_save
+from agents.config import TrainConfig, load_train_config
+from agents.evaluate import evaluate, mean_interval, parse_tracker, wilson_interval
+from agents.policy import NeighbourSetExtractor
+from agents.train import make_env_fn, make_model, make_vec_env, train
+from agents.vec_env import SwarmVecEnv, obs_dim
+from amber.cli import main as cli_main
+
+torch.set_num_threads(1)
+
+
+def _tiny(tmp_path, **kw):
+    return load_train_config("tiny", out_dir=str(tmp_path), save_path=str(tmp_path / "m.zip"),
+                             **kw)
+
+
+def _params(model):
+    return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+
+
+def test_config_is_strict(tmp_path):
+    with pytest.raises(ValueError, match="unknown keys"):
+        _tiny(tmp_path, bogus=1)
+    with pytest.raises(ValueError, match="extractor"):
+        TrainConfig(extractor="mlp")
+    with pytest.raises(ValueError, match="slots"):
+        TrainConfig(robots=(2, 16), slots=8)
+    for name in ("formation_4_oracle", "formation_4_pgo", "curriculum", "tiny"):
+        assert load_train_config(name).name.startswith(name.split("_4")[0])
+
+
+def test_vec_env_slots_padding_and_dead_slots(tmp_path):
+    cfg = _tiny(tmp_path)
+    venv = SwarmVecEnv(make_env_fn(cfg), slots=5, robots=2, k_max=4)
+    venv.seed(0)
+    obs = venv.reset()
+    assert obs.shape == (5, obs_dim(4, False)) and venv.live_slots == 4
+    assert not obs[4].any()  # dead slot
+    assert not obs[:4, 16 + 5:].any()  # K=1 of the env padded to 4 empty slots
+    for _ in range(45):
+        obs, rew, done, infos = venv.step(np.zeros((5, 2), np.float32))
+        assert rew[4] == 0 and not done[4]
+        if done[:4].any():
+            assert all("episode" in infos[s] and "terminal_observation" in infos[s]
+                       for s in range(4))
+    venv.set_robots(4)
+    assert venv.reset().shape == (5, obs_dim(4, False)) and venv.live_slots == 4
+
+
+def test_extractor_is_permutation_invariant_and_ignores_empty_slots():
+    import gymnasium
+    space = gymnasium.spaces.Box(-50, 50, (obs_dim(4, True),), np.float32)
+    for mode in ("deepsets", "attention"):
+        fe = NeighbourSetExtractor(space, cov=True, mode=mode)
+        x = torch.randn(3, space.shape[0])
+        nb = x[:, 16:36].reshape(3, 4, 5)
+        nb[:, :, 4] = torch.tensor([1.0, 1.0, 1.0, 0.0])
+        x[:, 16:36] = nb.reshape(3, 20)
+        perm = [2, 0, 1, 3]
+        y = x.clone()
+        y[:, 16:36] = nb[:, perm].reshape(3, 20)
+        y[:, 38:42] = x[:, 38:42][:, perm]
+        torch.testing.assert_close(fe(x), fe(y))
+        z = x.clone()
+        z[:, 31:35] = 7.0  # contents of the masked slot do not matter
+        z[:, 41] = 3.0
+        torch.testing.assert_close(fe(x), fe(z))
+
+
+def test_tiny_ppo_learns(tmp_path):
+    res = train(_tiny(tmp_path, total_timesteps=4096, learning_rate=1e-3), verbose=0)
+    ret = [r["ep_return"] for r in res.curve if np.isfinite(r["ep_return"])]
+    assert np.mean(ret[-3:]) > ret[0] + 2.0, ret
+    assert res.path.exists() and res.path.with_suffix(".json").exists()
+    assert (tmp_path / "tiny" / "curve.csv").exists()
+
+
+def test_seeding_gives_the_same_first_update(tmp_path):
+    def first_update(seed):
+        cfg = _tiny(tmp_path, seed=seed, total_timesteps=256)
+        model = make_model(cfg, make_vec_env(cfg))
+        model.learn(256)
+        return _params(model)
+    a, b, c = first_update(3), first_update(3), first_update(4)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
+def test_curriculum_stage_change_keeps_the_policy(tmp_path):
+    cfg = _tiny(tmp_path, robots=[2, 4], slots=8, total_timesteps=512)
+    venv = make_vec_env(cfg)
+    model = make_model(cfg, venv)
+    cb = CurriculumCallback(cfg.robots, threshold=0.0, window=1)
+    cb.init_callback(model)
+    policy, before = model.policy, _params(model)
+    cb._switch(1)
+    assert model.policy is policy and venv.robots == 4 and venv.num_envs == 8
+    assert all(torch.equal(before[k], v) for k, v in _params(model).items())
+    assert model._last_obs.shape == (8, obs_dim(cfg.neighbours, False))
+    # in training: a stage with success >= 0 advances after its first finished episode
+    model2 = make_model(cfg, make_vec_env(cfg))
+    cb2 = CurriculumCallback(cfg.robots, threshold=0.0, window=1)
+    policy2 = model2.policy
+    model2.learn(8 * 64 * 2, callback=cb2)
+    assert cb2.robots == 4 and model2.policy is policy2
+    assert [h["robots"] for h in cb2.history] == [2.0, 4.0]
+
+
+def test_save_load_round_trip_and_evaluate(tmp_path):
+    cfg = _tiny(tmp_path, total_timesteps=256)
+    model = make_model(cfg, make_vec_env(cfg))
+    model.learn(256)
+    path = atomic_save(model, tmp_path / "p.zip")
+    loaded = PPO.load(path, device="cpu")
+    x = np.random.default_rng(0).normal(size=(6, obs_dim(4, False))).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(x, deterministic=True)[0],
+                                  loaded.predict(x, deterministic=True)[0])
+    res = evaluate(path, ["oracle", "noisy-oracle:sigma_m=0.5"], episodes=2, robots=[2, 3],
+                   max_steps=15)
+    rows = res["results"]
+    assert len(rows) == 4
+    keys = {"policy", "tracker", "robots", "episodes", "success_rate", "success_ci95",
+            "return", "collisions", "rmse_m"}
+    assert all(keys <= set(r) for r in rows)
+    assert rows[0]["rmse_m"] == pytest.approx(0.0, abs=1e-9)
+    assert rows[1]["rmse_m"] > 0.3
+
+
+def test_statistics_helpers():
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    m, lo, hi = mean_interval(np.array([1.0, 2.0, 3.0, np.nan]))
+    assert m == 2.0 and lo < 2.0 < hi
+    assert parse_tracker("noisy-oracle:sigma_m=0.5") == ("noisy-oracle", {"sigma_m": 0.5})
+    with pytest.raises(ValueError):
+        parse_tracker("pgo:iterations")
+
+
+def test_cli_train_evaluate_and_bench_loop(tmp_path):
+    save = tmp_path / "cli.zip"
+    assert cli_main(["train", "--config", "tiny", "--timesteps", "256", "--save", str(save),
+                     "--quiet"]) == 0
+    out = tmp_path / "ev.json"
+    assert cli_main(["evaluate", "--policy", str(save), "--trackers", "oracle", "--episodes",
+                     "1", "--robots", "2", "--max-steps", "5", "--json", str(out),
+                     "--plots", str(tmp_path), "--quiet"]) == 0
+    assert json.loads(out.read_text())["results"][0]["episodes"] == 1
+    assert (tmp_path / "success_vs_tracker.png").exists()
+    out = tmp_path / "bench.json"
+    assert cli_main(["bench", "loop", "--robots", "3", "--tracker", "oracle", "--seconds",
+                     "0.2", "--repeats", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert {r["system"] for r in res["results"]} == {"plain", "wrapped"}
+    assert res["ratio_wrapped_over_plain"] > 0
+    assert cli_main(["train", "--config", "nope-not-a-config"]) == 2

@@ -1,0 +1,215 @@
+"""The AnyAmber tracker: stages, robustness, gradients through RPGO, checkpoints, fine-tuning."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from amber_loc.evaluate import frame_errors, run_tracker
+from amber_loc.model import AnyAmberModel, sensor_table
+from amber_loc.trackers.anyamber import ABLATIONS, AnyAmberOptions, AnyAmberTracker, egat_forward
+from amber_loc.train.finetune import (
+    FinetuneConfig,
+    finetune,
+    pose_losses,
+    record_problems,
+    rpgo_differentiable,
+)
+
+from helpers_sim import perturb_frame, record
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return record("open_field", steps=40, seed=3, num_robots=3, num_anchors=0, task="formation",
+                  tags_per_robot=2)
+
+
+@pytest.fixture(scope="module")
+def anchored():
+    return record("open_field", steps=40, seed=4, num_robots=2, num_anchors=4,
+                  tags_per_robot=1)
+
+
+@pytest.fixture()
+def model():
+    torch.manual_seed(0)
+    return AnyAmberModel()
+
+
+def _finite(est):
+    return (np.isfinite(est.poses).all() and np.isfinite(est.cov).all()
+            and est.poses.shape[:2] == est.valid.shape)
+
+
+@pytest.mark.parametrize("stages", sorted(ABLATIONS))
+def test_every_stage_combination_tracks(torch_one_thread, seq, model, stages):
+    tr = AnyAmberTracker(model, AnyAmberOptions(**ABLATIONS[stages]))
+    est = run_tracker(tr, seq)
+    assert all(_finite(e) for e in est)
+    assert est[-1].poses.shape == (3, 3, 4)  # every robot is a view
+    assert est[-1].info["stages"] == AnyAmberOptions(**ABLATIONS[stages]).stages
+    assert frame_errors(est, seq).rmse < 5.0
+
+
+def test_map_frame_with_anchors(torch_one_thread, anchored, model):
+    est = run_tracker(AnyAmberTracker(model), anchored)
+    assert est[-1].refs.tolist() == [-1]
+    assert all(_finite(e) for e in est)
+
+
+def test_bad_options_name_the_field():
+    with pytest.raises(ValueError, match="cpgo_iterations"):
+        AnyAmberOptions(cpgo_iterations=0)
+    with pytest.raises(ValueError, match="at least one"):
+        AnyAmberOptions(cpgo=False, egat=False, rpgo=False)
+    with pytest.raises(ValueError, match="egat_var_floor"):
+        AnyAmberOptions(egat_var_floor=-1.0)
+
+
+def _blank(frame):
+    r, b = frame.ranges, frame.bearings
+    return replace(frame, ranges=replace(r, valid=np.zeros_like(r.valid)),
+                   bearings=replace(b, valid=np.zeros_like(b.valid)))
+
+
+def test_no_nan_for_degenerate_frames(torch_one_thread, seq, model):
+    rng = np.random.default_rng(0)
+    tr = AnyAmberTracker(model)
+    tr.reset()
+    for t in range(len(seq)):
+        f = seq.frame(t)
+        kind = t % 4
+        if kind == 1:
+            f = _blank(f)  # no range, no bearing
+        elif kind == 2:  # exactly one range
+            keep = np.zeros_like(f.ranges.valid)
+            keep[np.flatnonzero(f.ranges.valid)[:1]] = True
+            f = replace(f, ranges=replace(f.ranges, valid=keep))
+        elif kind == 3:  # "all NLOS": every range 2-4 m too long, plus garbage values
+            f = perturb_frame(replace(f, ranges=replace(
+                f.ranges, value=f.ranges.value + rng.uniform(2, 4, f.ranges.value.size))), rng)
+        assert _finite(tr.update(f))
+
+
+def test_recovers_after_two_second_blackout(torch_one_thread, model):
+    seq = record("open_field", steps=90, seed=5, num_robots=3, num_anchors=0, task="formation",
+                 tags_per_robot=2)
+    tr = AnyAmberTracker(model)
+    tr.reset()
+    est = []
+    for t in range(len(seq)):
+        f = seq.frame(t)
+        est.append(tr.update(_blank(f) if 30 <= t < 50 else f))  # dt 0.1 s: 2 s blackout
+    err = frame_errors(est, seq).per_frame_rmse
+    before, after = np.median(err[20:30]), np.median(err[75:])
+    assert np.isfinite(err).all()
+    assert after < 2.0 * before + 0.3, (before, after)
+
+
+def test_gradients_reach_egat_covariance_heads_through_rpgo(torch_one_thread, seq, model):
+    tr = AnyAmberTracker(model, replace(AnyAmberOptions(), pgo=replace(
+        AnyAmberOptions().pgo, association="truth")))
+    problems = record_problems(tr, seq.slice(0, 6))[:6]
+    poses, var = egat_forward(model, problems)
+    x = rpgo_differentiable(tr, problems, poses, var, iterations=2)
+    truth = torch.stack([torch.as_tensor(p.truth) for p in problems])
+    loss = ((x - truth) ** 2).sum()
+    loss.backward()
+    g = [p.grad for p in model.egat.base_var.parameters()]
+    assert all(gi is not None for gi in g)
+    assert sum(float(gi.abs().sum()) for gi in g) > 0
+
+
+def test_pose_losses_hand_computed():
+    pose = torch.tensor([[[1.0, 2.0, 0.0, math.pi - 0.1]]])
+    truth = torch.tensor([[[0.0, 0.0, 0.0, -math.pi + 0.1]]])
+    var = torch.tensor([[[1.0, 4.0, 1.0, 0.5]]])
+    mask = torch.tensor([[[True, True, False, True]]])
+    mse, ml = pose_losses(pose, var, truth, mask, logdet=0.04)
+    e2 = torch.tensor([1.0, 4.0, 0.04])  # yaw error wraps to -0.2
+    assert mse.item() == pytest.approx(float(e2.mean()), rel=1e-5)
+    v = torch.tensor([1.0, 4.0, 0.5])
+    want = float((0.04 * torch.log(v) + e2 / v).mean())
+    assert ml.item() == pytest.approx(want, rel=1e-5)
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path, seq, model):
+    path = model.save(tmp_path / "m.pt", note="test")
+    back = AnyAmberModel.from_checkpoint(path)
+    for a, b in zip(model.state_dict().values(), back.state_dict().values()):
+        assert torch.equal(a, b)
+    assert back.train_info["note"] == "test"
+    tuned = AnyAmberModel()
+    tuned.range_filter.set_sensor_embeddings(True)
+    tuned.sensor_table = sensor_table(seq.layout)
+    p2 = tuned.save(tmp_path / "tuned.pt")
+    other = record("open_field", steps=2, seed=0, num_robots=4, num_anchors=0, task="formation",
+                   tags_per_robot=2)
+    tr = AnyAmberTracker(AnyAmberModel.from_checkpoint(p2))
+    tr.reset()
+    with pytest.raises(ValueError, match="num_robots: checkpoint 3 vs frame 4"):
+        tr.update(other.frame(0))
+    ckpt = torch.load(path, weights_only=False)
+    ckpt["version"] = 99
+    torch.save(ckpt, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="version 99"):
+        AnyAmberModel.from_checkpoint(tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="does not exist"):
+        AnyAmberModel.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_tiny_finetune_lowers_rmse(torch_one_thread):
+    kw = dict(num_robots=3, num_anchors=4, tags_per_robot=1)
+    train = record("open_field", steps=60, seed=11, **kw)
+    test = record("open_field", steps=60, seed=12, **kw)
+    torch.manual_seed(1)
+    m = AnyAmberModel()
+    with torch.no_grad():  # a deliberately bad start: EGAT moves every robot by ~0.6 m
+        m.egat.base_delta[-1].bias.copy_(torch.tensor([0.5, -0.4, 0.0, 0.1]))
+    opts = AnyAmberOptions(gru=False, rpgo=False)
+    before = frame_errors(run_tracker(AnyAmberTracker(m, opts), test), test).rmse
+    cfg = FinetuneConfig(range_steps=0, rounds=1, epochs=12, batch_problems=8, lr=1e-2)
+    info = finetune(m, train, opts, cfg, log=lambda s: None)
+    after = frame_errors(run_tracker(AnyAmberTracker(m, opts), test), test).rmse
+    losses = info["egat_mse"][0]
+    assert losses[-1] < 0.5 * losses[0], losses
+    assert after < 0.9 * before, (before, after)
+
+
+def test_update_many_equals_one_by_one(torch_one_thread, seq, anchored, model):
+    from amber_loc.trackers.anyamber import update_many
+    seqs = [seq, seq.slice(5), seq.slice(10)]
+    single = [AnyAmberTracker(model) for _ in seqs]
+    batched = [AnyAmberTracker(model, single[0].aopt) for _ in seqs]
+    for tr in single + batched:
+        tr.reset()
+    for t in range(20):
+        frames = [s.frame(t) for s in seqs]
+        want = [tr.update(f) for tr, f in zip(single, frames)]
+        got = update_many(batched, frames)
+        for w, g in zip(want, got):
+            np.testing.assert_allclose(g.poses, w.poses, atol=1e-6)
+            np.testing.assert_allclose(g.cov, w.cov, atol=1e-6, rtol=1e-5)
+
+
+def test_online_finetune_through_the_wrapper(torch_one_thread):
+    """The wrapper's online fine-tuning hook reaches AnyAmber and lowers its error."""
+    from amber_env import swarm_v0
+    from amber_loc.wrappers import LocalizationWrapper
+    torch.manual_seed(2)
+    m = AnyAmberModel()
+    with torch.no_grad():  # a bad start that fine-tuning can fix
+        m.egat.base_delta[-1].bias.copy_(torch.tensor([0.5, -0.4, 0.0, 0.0]))
+    tr = AnyAmberTracker(m, AnyAmberOptions(gru=False, rpgo=False))
+    env = LocalizationWrapper(swarm_v0.parallel_env("open_field", num_robots=3, num_anchors=4,
+                                                    tags_per_robot=1, max_steps=80),
+                              tracker=tr, finetune_every=10, buffer_size=40)
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: np.zeros(env.action_space(a).shape, np.float32) for a in env.agents})
+    log = env.finetune_log
+    assert len(log) >= 6 and all(np.isfinite(r["rmse_m"]) for r in log)
+    assert np.mean([r["rmse_m"] for r in log[-2:]]) < 0.8 * log[0]["rmse_m"], log
