@@ -21,7 +21,9 @@ batched call per stage:
    variances, plus the observations; its poses and marginal covariances are the estimate.
 
 Stages can be switched off (:data:`ABLATIONS`, the paper's Table III). No NaN leaves
-:meth:`AnyAmberTracker.update`: a non-finite network output falls back to the stage's input.
+:meth:`AnyAmberTracker.update`: a non-finite network output falls back to the stage's input, and
+so does EGAT on a view without any range (bearings only leave the scale free; measured on
+MRCLAM, which has no UWB, EGAT's corrections otherwise accumulated to 178 m).
 """
 
 from __future__ import annotations
@@ -176,8 +178,8 @@ class AnyAmberTracker(PGOTracker):
         out = []
         for prob, p, s in zip(problems, poses, var):
             p, s = p.double().numpy(), s.double().numpy()
-            if not (np.isfinite(p).all() and np.isfinite(s).all()):
-                out.append(prob)
+            if not (np.isfinite(p).all() and np.isfinite(s).all()) or prob.range_i.size == 0:
+                out.append(prob)  # no range: nothing fixes the scale EGAT corrects against
                 continue
             cov = np.zeros((p.shape[0], 4, 4))
             idx = np.arange(4)
