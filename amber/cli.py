@@ -137,7 +137,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(f"loading {spec}")
         cases.extend(real_cases(spec, max_frames=args.max_frames))
     from amber_loc.suite_anyamber import AnyAmberMethods
-    anyamber = AnyAmberMethods(checkpoint=args.checkpoint, save_dir=args.save_finetuned)
+    anyamber = AnyAmberMethods(checkpoint=args.checkpoint, save_dir=args.save_finetuned,
+                               range_mode=args.range_mode, association=args.association)
     rows = run_suite(cases, _split(args.methods), plot_dir=Path(args.plots) if args.plots
                      else None, anyamber=anyamber)
     print(markdown_table(rows))
@@ -232,6 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--max-frames", type=int, default=None, help="cap test frames per case")
     ev.add_argument("--checkpoint", default=None,
                     help="run this AnyAmber checkpoint as method 'anyamber' (no fine-tuning)")
+    ev.add_argument("--range-mode", default="filtered", choices=("filtered", "raw"),
+                    help="AnyAmber: the GRU's ranges, or raw ranges vetted by the GRU")
+    ev.add_argument("--association", default="nearest",
+                    help="AnyAmber's bearing association at test time (a matcher id, e.g. "
+                         "tgnn-compact-win3; its network is then fine-tuned with the rest)")
     ev.add_argument("--save-finetuned", default=None,
                     help="directory for the models fine-tuned by the anyamber methods")
     ev.set_defaults(func=_cmd_eval)

@@ -76,6 +76,15 @@ class AnyAmberModel(nn.Module):
         self.egat = HeteroEGAT(egat_config)
         self.sensor_table: dict[str, int] | None = None
         self.train_info: dict[str, Any] = {}
+        self.matcher: Any = None  # an optional MatchingNetwork, fine-tuned with the rest
+
+    def attach_matcher(self, path: str | os.PathLike | None = None) -> AnyAmberModel:
+        """Carry a copy of the bearing matching network (default: the shipped one) so that it
+        is fine-tuned and saved with this model; returns self."""
+        from .matching.matcher import DEFAULT_CHECKPOINT
+        from .nn.matching import MatchingNetwork
+        self.matcher = MatchingNetwork.from_checkpoint(path or DEFAULT_CHECKPOINT)
+        return self
 
     def __repr__(self) -> str:
         n = sum(p.numel() for p in self.parameters())
@@ -112,7 +121,10 @@ class AnyAmberModel(nn.Module):
                 "range_filter_embeddings": bool(self.range_filter.use_sensor_embeddings),
                 "egat_config": dataclasses.asdict(self.egat.config),
                 "egat_state": self.egat.state_dict(),
-                "sensor_table": self.sensor_table, "train_info": info}
+                "sensor_table": self.sensor_table, "train_info": info,
+                "matcher_config": (None if self.matcher is None
+                                   else dataclasses.asdict(self.matcher.config)),
+                "matcher_state": None if self.matcher is None else self.matcher.state_dict()}
 
     def save(self, path: str | os.PathLike, **train_info: Any) -> Path:
         """Write the checkpoint atomically (no half-written file survives a crash)."""
@@ -138,6 +150,13 @@ class AnyAmberModel(nn.Module):
                                  f"{list(unexpected)[:5]})")
         model.range_filter.set_sensor_embeddings(bool(ckpt.get("range_filter_embeddings")))
         model.sensor_table = ckpt.get("sensor_table")
+        if ckpt.get("matcher_state") is not None:
+            from .nn.matching import MatchingConfig, MatchingNetwork
+            cfg = {k: tuple(v) if isinstance(v, list) else v
+                   for k, v in ckpt["matcher_config"].items()}
+            model.matcher = MatchingNetwork(MatchingConfig(**cfg))
+            model.matcher.load_state_dict(ckpt["matcher_state"])
+            model.matcher.eval()
         model.train_info = dict(ckpt.get("train_info") or {})
         return model
 

@@ -172,7 +172,8 @@ def build_problem(frame: MeasurementFrame, ref: int = REF_MAP,
                   prior: np.ndarray | None = None, prior_cov: np.ndarray | None = None,
                   truth: np.ndarray | None = None, range_value: np.ndarray | None = None,
                   range_sigma: np.ndarray | float = 0.1,
-                  ref_pose: np.ndarray | None = None) -> Problem:
+                  ref_pose: np.ndarray | None = None,
+                  bearing_weight: np.ndarray | None = None) -> Problem:
     """Build the graph of ``frame`` for reference ``ref``.
 
     Args:
@@ -188,6 +189,8 @@ def build_problem(frame: MeasurementFrame, ref: int = REF_MAP,
         range_sigma: scalar or (M,) standard deviations.
         ref_pose: (4,) world pose of the reference robot used to express ``prior``/``truth``
             (default: its row of ``prior``; for ``truth``, its row of ``truth``).
+        bearing_weight: (N, K) weight of each detection's bearing edge in [0, 1] (e.g. a
+            matcher's match probability), default 1.
     Raises:
         ValueError: on an unknown reference, a map reference without anchors or shape errors.
     """
@@ -208,7 +211,7 @@ def build_problem(frame: MeasurementFrame, ref: int = REF_MAP,
         fixed_points, fixed_ids = offsets.copy(), lay.tag_id(ref, np.arange(t))
     rng_part = _range_edges(frame, ref, slot_of_robot, offsets, fixed_points, range_value,
                             range_sigma)
-    brg = _bearing_edges(frame, ref, slot_of_robot, association)
+    brg = _bearing_edges(frame, ref, slot_of_robot, association, bearing_weight)
     prior_w = np.zeros((n, 4)) if prior is None else _check_poses(prior, n, "prior")
     cov_w = (np.tile(np.diag([25.0, 25.0, 25.0, np.pi ** 2]), (n, 1, 1)) if prior_cov is None
              else np.asarray(prior_cov, float))
@@ -277,7 +280,7 @@ def _range_edges(frame, ref, slot_of_robot, offsets, fixed_points, range_value, 
             side_i, side_j)
 
 
-def _bearing_edges(frame, ref, slot_of_robot, association):
+def _bearing_edges(frame, ref, slot_of_robot, association, weight=None):
     n, k = frame.bearings.valid.shape
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
     if association is None or k == 0:
@@ -291,7 +294,9 @@ def _bearing_edges(frame, ref, slot_of_robot, association):
     obs, slot, tgt = obs[keep], slot[keep], tgt[keep]
     def node(robot):  # noqa: E306 - tiny local mapping
         return np.where(robot == ref, -1, slot_of_robot[robot])
-    return (node(obs), node(tgt), frame.bearings.vectors[obs, slot], np.ones(obs.size))
+    w = np.ones(obs.size) if weight is None else np.clip(
+        np.nan_to_num(np.asarray(weight, float)[obs, slot]), 0.0, 1.0)
+    return (node(obs), node(tgt), frame.bearings.vectors[obs, slot], w)
 
 
 def _observability(offsets, fixed_points, rng_part, brg, n_base, ref):
@@ -329,8 +334,9 @@ class ProblemBatch:
     ``observable`` (P, B, 4), ``fixed`` (P, F, 3) + ``fixed_mask``, ranges ``range_i``,
     ``range_j`` (P, E) (-1 fixed end), ``range_a``, ``range_b`` (P, E, 3), ``range_value``,
     ``range_sigma``, ``range_mask`` (P, E); bearings ``bearing_obs``, ``bearing_tgt`` (P, G),
-    ``bearing_vec`` (P, G, 3), ``bearing_mask`` (P, G). Padded ranges/bearings point at base 0
-    with mask False; padded base robots have mask False and identity priors.
+    ``bearing_vec`` (P, G, 3), ``bearing_mask`` (P, G), ``bearing_weight`` (P, G) (0 padded).
+    Padded ranges/bearings point at base 0 with mask False; padded base robots have mask False
+    and identity priors.
     """
 
     base_mask: np.ndarray
@@ -351,6 +357,7 @@ class ProblemBatch:
     bearing_tgt: np.ndarray
     bearing_vec: np.ndarray
     bearing_mask: np.ndarray
+    bearing_weight: np.ndarray
 
     @property
     def size(self) -> int:
@@ -397,4 +404,5 @@ def batch_problems(problems: list[Problem]) -> ProblemBatch:
         bearing_obs=_pad([p.bearing_obs for p in problems], g, 0).astype(np.int64),
         bearing_tgt=_pad([p.bearing_tgt for p in problems], g, 0).astype(np.int64),
         bearing_vec=_pad([p.bearing_vec.reshape(-1, 3) for p in problems], g),
-        bearing_mask=mask([p.bearing_vec.shape[0] for p in problems], g))
+        bearing_mask=mask([p.bearing_vec.shape[0] for p in problems], g),
+        bearing_weight=_pad([np.asarray(p.bearing_weight, float) for p in problems], g))

@@ -56,8 +56,10 @@ class AnyAmberMethods:
 
     def __init__(self, checkpoint: str | None = None, pretrained: str | None = None,
                  config: FinetuneConfig | None = None, save_dir: str | Path | None = None,
-                 log: Callable[[str], None] = print) -> None:
+                 log: Callable[[str], None] = print, range_mode: str = "filtered",
+                 association: str = "nearest") -> None:
         self.checkpoint, self.pretrained = checkpoint, pretrained
+        self.range_mode, self.association = range_mode, association
         self.config = FinetuneConfig() if config is None else config
         self.save_dir = None if save_dir is None else Path(save_dir)
         self.log = log
@@ -74,9 +76,11 @@ class AnyAmberMethods:
             model = AnyAmberModel()
         else:
             model = AnyAmberModel.from_checkpoint(self.pretrained)
+        if self.association not in ("nearest", "truth", "none") and model.matcher is None:
+            model.attach_matcher()  # the shipped matching network, tuned with the rest
         if variant != "anyamber-pre" and not (variant == "anyamber" and self.checkpoint):
             self.log(f"  {case.name}: fine-tuning {variant} on {len(case.finetune)} frames")
-            opts = self.options(ABLATIONS["full"], bias)
+            opts = self._options(ABLATIONS["full"], bias)
             train_opts = replace(opts, pgo=replace(opts.pgo, association="truth"))
             self.info[key] = finetune(model, case.finetune, train_opts, self.config,
                                       log=self.log)
@@ -87,12 +91,17 @@ class AnyAmberMethods:
         return model
 
     @staticmethod
-    def options(stages: dict[str, bool], bias: float) -> AnyAmberOptions:
-        base = AnyAmberOptions()
+    def options(stages: dict[str, bool], bias: float,
+                range_mode: str = "filtered") -> AnyAmberOptions:
+        base = AnyAmberOptions(range_mode=range_mode)
         return replace(base, pgo=replace(base.pgo, bias=bias), **stages)
 
     def factory(self, name: str, case: Any, bias: float) -> Callable[[], AnyAmberTracker]:
         variant, stages = _parse(name)
         model = self._tuned(variant, case, bias)
-        opts = self.options(stages, bias)
+        opts = self._options(stages, bias)
         return lambda: AnyAmberTracker(model, opts)
+
+    def _options(self, stages: dict[str, bool], bias: float) -> AnyAmberOptions:
+        o = self.options(stages, bias, self.range_mode)
+        return replace(o, pgo=replace(o.pgo, association=self.association))

@@ -213,3 +213,28 @@ def test_online_finetune_through_the_wrapper(torch_one_thread):
     log = env.finetune_log
     assert len(log) >= 6 and all(np.isfinite(r["rmse_m"]) for r in log)
     assert np.mean([r["rmse_m"] for r in log[-2:]]) < 0.8 * log[0]["rmse_m"], log
+
+
+def test_matcher_is_fine_tuned_saved_and_used(torch_one_thread, tmp_path):
+    """A model can carry the matching network: fine-tuning lowers its match loss, the checkpoint
+    keeps it, and a tracker with a network association uses it."""
+    seq = record("cluttered_lab", steps=40, seed=6, num_robots=4, tags_per_robot=2)
+    m = AnyAmberModel().attach_matcher()
+    before = {k: v.clone() for k, v in m.matcher.state_dict().items()}
+    cfg = FinetuneConfig(range_steps=0, rounds=0, matcher_steps=30)
+    info = finetune(m, seq, AnyAmberOptions(gru=False), cfg, log=lambda s: None)
+    assert info["matcher"]["steps"] == 30
+    assert info["matcher"]["loss_last"] < info["matcher"]["loss_first"]
+    back = AnyAmberModel.from_checkpoint(m.save(tmp_path / "m.pt"))
+    for k, v in back.matcher.state_dict().items():
+        assert torch.equal(v, m.matcher.state_dict()[k])
+    assert any(not torch.equal(v, before[k]) for k, v in back.matcher.state_dict().items())
+    opts = replace(AnyAmberOptions(gru=False), pgo=replace(AnyAmberOptions().pgo,
+                                                           association="tgnn-compact-win3"))
+    tr = AnyAmberTracker(back, opts)
+    est = run_tracker(tr, seq.slice(0, 5))
+    assert all(_finite(e) for e in est)
+    assert tr._matchers and all(mt.net.state_dict().keys() == back.matcher.state_dict().keys()
+                                for mt in tr._matchers.values())
+    assert any(p is q for p, q in zip(next(iter(tr._matchers.values())).net.parameters(),
+                                      back.matcher.parameters()))

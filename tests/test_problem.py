@@ -172,3 +172,20 @@ def test_more_tags_than_fixed_points():
         to_fixed = prob.range_j < 0
         np.testing.assert_allclose(prob.range_b[to_fixed], np.broadcast_to(
             seq.layout.anchor_positions[0], prob.range_b[to_fixed].shape))
+
+
+def test_bearing_weights_follow_the_detections():
+    """Per-detection weights (a matcher's match probabilities) land on their bearing edges."""
+    from amber_loc.problem import build_problem
+
+    from helpers_sim import record
+    seq = record("cluttered_lab", steps=30, seed=2, num_robots=4, tags_per_robot=2)
+    t = next(t for t in range(len(seq)) if seq.truth(t).bearing_robot.max() >= 0)
+    f, g = seq.frame(t), seq.truth(t)
+    w = np.random.default_rng(0).random(f.bearings.valid.shape)
+    prob = build_problem(f, ref=0, association=g.bearing_robot, bearing_weight=w)
+    plain = build_problem(f, ref=0, association=g.bearing_robot)
+    obs, slot = np.nonzero(f.bearings.valid & (g.bearing_robot >= 0))
+    assert prob.bearing_weight.size == plain.bearing_weight.size > 0
+    np.testing.assert_allclose(np.sort(prob.bearing_weight), np.sort(w[obs, slot]))
+    np.testing.assert_allclose(plain.bearing_weight, 1.0)

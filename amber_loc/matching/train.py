@@ -33,7 +33,8 @@ from amber_loc.nn.matching import CHECKPOINT_VERSION, MatchingConfig, MatchingNe
 
 from .data import MatchDataset, PriorNoise, simulate_corpus
 
-__all__ = ["TrainConfig", "build_datasets", "train", "save_checkpoint", "pick_threshold"]
+__all__ = ["TrainConfig", "build_datasets", "train", "save_checkpoint", "pick_threshold",
+           "finetune_matcher"]
 
 R_MAX, K_MAX = 15, 16
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -218,3 +219,38 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def finetune_matcher(net: MatchingNetwork, seqs: list, steps: int = 100, lr: float = 3e-4,
+                     batch: int = 32, seed: int = 0, noise: PriorNoise | None = None
+                     ) -> dict[str, float]:
+    """Fine-tune ``net`` in place on recorded trajectories of one deployment (with their true
+    association) by the match loss, every strategy of the net's window; keeps the threshold.
+    Returns ``{"loss_first", "loss_last", "steps", "items"}`` (``steps = 0``: nothing to learn
+    from, e.g. no detection in the trajectories)."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"steps={steps!r} must be an int >= 0")
+    rng = np.random.default_rng(seed)
+    ds = MatchDataset(R_MAX, K_MAX)
+    for seq in seqs:
+        if seq.arrays["bearing_valid"].any() and 2 <= seq.num_robots <= R_MAX + 1:
+            ds.add_sequence(seq, noise or PriorNoise(), rng)
+    ds.finalize()
+    if not len(ds) or steps == 0:
+        return {"loss_first": float("nan"), "loss_last": float("nan"), "steps": 0.0,
+                "items": float(len(ds))}
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    fast = net.with_config(sinkhorn_iters=20)
+    net.train()
+    losses = []
+    for _ in range(steps):
+        x = ds.batch(rng.integers(0, len(ds), min(batch, len(ds))), net.config.window)
+        loss = sum(o["loss"] for o in fast.run(x, ("split", "compact", "sequential")))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        opt.step()
+        losses.append(float(loss.detach()))
+    net.eval()
+    return {"loss_first": losses[0], "loss_last": float(np.mean(losses[-10:])),
+            "steps": float(steps), "items": float(len(ds))}

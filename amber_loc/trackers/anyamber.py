@@ -57,6 +57,9 @@ class AnyAmberOptions:
         egat_range_sigma: range sigma (m) written into EGAT's graph (it was pretrained with the
             fixed 0.1 m of raw ranges; the GRU's own sigmas would be out of its training
             distribution); ``None`` passes the GRU's sigmas through.
+        range_mode: ``"filtered"`` (the paper: the GRU's range and sigma replace the raw range)
+            or ``"raw"`` (the raw range minus the calibrated bias with ``pgo.range_sigma``, kept
+            only within ``raw_gate`` GRU sigmas of the GRU's range: no filter lag).
         pgo: prediction, initialization, association, gating, divergence
             (:class:`~amber_loc.trackers.pgo.PGOOptions`).
     """
@@ -70,6 +73,8 @@ class AnyAmberOptions:
     range_sigma_floor: float = 0.03
     egat_var_floor: float = 1e-3
     egat_range_sigma: float | None = 0.1
+    range_mode: str = "filtered"
+    raw_gate: float = 3.0
     pgo: PGOOptions = field(default_factory=PGOOptions)
 
     def __post_init__(self) -> None:
@@ -90,6 +95,11 @@ class AnyAmberOptions:
         s = self.egat_range_sigma
         if s is not None and not (isinstance(s, int | float) and 0 < s < float("inf")):
             raise ValueError(f"AnyAmberOptions.egat_range_sigma={s!r} must be None or > 0")
+        if self.range_mode not in ("filtered", "raw"):
+            raise ValueError(f"AnyAmberOptions.range_mode={self.range_mode!r}; allowed "
+                             "'filtered' (the GRU's ranges), 'raw' (raw ranges vetted by it)")
+        if not (isinstance(self.raw_gate, int | float) and self.raw_gate > 0):
+            raise ValueError(f"AnyAmberOptions.raw_gate={self.raw_gate!r} must be > 0")
         if not isinstance(self.pgo, PGOOptions):
             raise ValueError(f"AnyAmberOptions.pgo must be a PGOOptions, got {type(self.pgo)}")
 
@@ -141,6 +151,7 @@ class AnyAmberTracker(PGOTracker):
         self._stream = None
         self.record = False  # keep each frame's EGAT-input problems in ``recorded`` (training)
         self.recorded: list[Problem] = []
+        self.matcher_net = self.model.matcher  # the model's own (fine-tuned) matcher, if any
         super().__init__(self.aopt.pgo, seed)
 
     @classmethod
@@ -167,9 +178,15 @@ class AnyAmberTracker(PGOTracker):
         with torch.no_grad():
             value, sigma = self._stream.update(frame)
         sigma = np.maximum(np.nan_to_num(sigma, nan=1.0), self.aopt.range_sigma_floor)
+        bias = 0.0
+        if self.aopt.range_mode == "raw":  # the GRU vets each raw range instead of replacing it
+            raw = frame.ranges.value - self.opt.bias
+            off = np.abs(raw - np.nan_to_num(value, nan=np.inf)) > self.aopt.raw_gate * sigma
+            value = np.where(np.isnan(value) | off, np.nan, raw)
+            sigma = np.full_like(sigma, self.opt.range_sigma)
         if self.opt.gate_sigma is None:
-            return value, sigma, 0.0
-        return self._gated(frame, value, sigma), sigma, 0.0
+            return value, sigma, bias
+        return self._gated(frame, value, sigma), sigma, bias
 
     def _egat(self, problems: list[Problem]) -> list[Problem]:
         """Problems whose prior is EGAT's output (falls back to the input where not finite)."""

@@ -180,7 +180,8 @@ def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64,
         vec = np.where(batch.bearing_mask[..., None], batch.bearing_vec, [1.0, 0.0, 0.0])
         factors.append(BearingFactor(torch.as_tensor(ob), torch.as_tensor(tg), t(vec),
                                      float(np.radians(opt.bearing_sigma_deg)),
-                                     mask=torch.as_tensor(batch.bearing_mask), loss=huber))
+                                     mask=t(batch.bearing_mask * batch.bearing_weight),
+                                     loss=huber))
     return x0, factors, fixed
 
 
@@ -202,6 +203,7 @@ class PGOTracker:
         self.t_prev: float | None = None
         self._rng = np.random.default_rng(self.seed)
         self._matchers: dict[int, object] = {}  # per view, for matcher-method associations
+        self.matcher_net = getattr(self, "matcher_net", None)  # a network to use, if any
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -242,12 +244,20 @@ class PGOTracker:
         problems = []
         for v, ref in enumerate(self.refs):
             val = values[v] if isinstance(values, list) else values
-            problems.append(build_problem(frame, ref=int(ref),
-                                          association=self._association(frame, v, truth),
+            assoc = self._association(frame, v, truth)
+            problems.append(build_problem(frame, ref=int(ref), association=assoc,
                                           prior=self.poses[v], prior_cov=self.cov[v],
                                           ref_pose=None if ref == REF_MAP else np.zeros(4),
-                                          range_sigma=sigma, range_value=val))
+                                          range_sigma=sigma, range_value=val,
+                                          bearing_weight=self._bearing_weight(v)))
         return problems
+
+    def _bearing_weight(self, v: int) -> np.ndarray | None:
+        """The network matcher's match probabilities as bearing weights (1 otherwise)."""
+        m = self._matchers.get(v)
+        if m is None or not hasattr(m, "net"):
+            return None
+        return getattr(m, "last_scores", None)
 
     def _gated(self, frame: MeasurementFrame, values: np.ndarray | None = None,
                sigma: np.ndarray | float | None = None) -> list[np.ndarray]:
@@ -354,7 +364,7 @@ class PGOTracker:
         if v not in self._matchers:
             from ..matching.matcher import make_matcher
             shared = next(iter(self._matchers.values()), None)  # one network for all views
-            net = getattr(shared, "net", None)
+            net = getattr(shared, "net", None) or self.matcher_net
             self._matchers[v] = make_matcher(self.opt.association, net=net)
         return self._matchers[v]
 

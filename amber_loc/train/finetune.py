@@ -5,6 +5,8 @@ from-scratch baseline) to one deployment from one recorded trajectory with groun
 
 1. **Range filter**, sensor embeddings on: the range ML loss (eq. 6) against the true ranges of
    the trajectory; the embeddings of each tx/rx id learn that deployment's per-pair biases.
+   The matching network, when the model carries one, by its match loss (eq. 4) on the
+   trajectory's true associations.
 2. **Roll-outs**: the tracker (all stages, the model being tuned) runs over the trajectory; the
    EGAT input of every frame and view (the CPGO-refined prior, the filtered ranges, the
    associated bearings) is recorded with the true poses in that view's frame.
@@ -54,6 +56,8 @@ class FinetuneConfig:
         max_problems: cap on recorded problems per round (random subset).
         max_prior_error: robots whose recorded prior is farther (m) from the truth are left
             out of the loss (mirror-image or diverged priors).
+        matcher_steps: match-loss steps of the model's matching network (when it carries one,
+            :meth:`~amber_loc.model.AnyAmberModel.attach_matcher`).
         seed: seeds the minibatch order and the subset.
     """
 
@@ -69,13 +73,15 @@ class FinetuneConfig:
     logdet: float = 0.04
     max_problems: int = 240
     max_prior_error: float = 1.5
+    matcher_steps: int = 100
     seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("range_steps", "rounds", "epochs", "batch_problems", "rpgo_iterations",
-                     "max_problems", "seed"):
+                     "max_problems", "matcher_steps", "seed"):
             v = getattr(self, name)
-            low = 0 if name in ("range_steps", "rounds", "epochs", "seed") else 1
+            low = 0 if name in ("range_steps", "rounds", "epochs", "matcher_steps",
+                                "seed") else 1
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ValueError(f"FinetuneConfig.{name}={v!r} must be an int >= {low}")
         for name in ("range_lr", "lr", "w_ml", "logdet", "max_prior_error"):
@@ -286,6 +292,11 @@ def finetune(model: AnyAmberModel, seq: Sequence | list[Sequence],
         if opts.gru and cfg.range_steps:
             summary["range"] = [_tune_range_filter(model, s, cfg, len(seqs), log)
                                 for s in seqs]
+        if model.matcher is not None and cfg.matcher_steps:
+            from ..matching.train import finetune_matcher
+            summary["matcher"] = finetune_matcher(model.matcher, seqs, cfg.matcher_steps,
+                                                  seed=cfg.seed)
+            log(f"  matcher: {summary['matcher']}")
         tracker = AnyAmberTracker(model, opts, seed=cfg.seed)
         rounds = []
         for r in range(cfg.rounds):
