@@ -35,7 +35,8 @@ def test_config_is_strict(tmp_path):
         TrainConfig(extractor="mlp")
     with pytest.raises(ValueError, match="slots"):
         TrainConfig(robots=(2, 16), slots=8)
-    for name in ("formation_4_oracle", "formation_4_pgo", "curriculum", "tiny"):
+    for name in ("formation_4_oracle", "formation_4_pgo", "formation_4_anyamber", "curriculum",
+                 "tiny"):
         assert load_train_config(name).name.startswith(name.split("_4")[0])
 
 
