@@ -30,7 +30,7 @@ bench: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/mypy amber amber_env
+	$(VENV)/bin/mypy amber amber_env amber_loc agents
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

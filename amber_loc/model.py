@@ -57,7 +57,8 @@ def _egat_config(d: dict[str, Any]) -> EGATConfig:
     if unknown:
         raise ValueError(f"checkpoint egat_config has unknown keys {unknown}; this version "
                          f"knows {sorted(known)}: the checkpoint is from another version")
-    return EGATConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return EGATConfig(**fields)
 
 
 class AnyAmberModel(nn.Module):
@@ -152,8 +153,8 @@ class AnyAmberModel(nn.Module):
         model.sensor_table = ckpt.get("sensor_table")
         if ckpt.get("matcher_state") is not None:
             from .nn.matching import MatchingConfig, MatchingNetwork
-            cfg = {k: tuple(v) if isinstance(v, list) else v
-                   for k, v in ckpt["matcher_config"].items()}
+            cfg: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                                   for k, v in ckpt["matcher_config"].items()}
             model.matcher = MatchingNetwork(MatchingConfig(**cfg))
             model.matcher.load_state_dict(ckpt["matcher_state"])
             model.matcher.eval()

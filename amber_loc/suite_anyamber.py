@@ -94,7 +94,8 @@ class AnyAmberMethods:
     def options(stages: dict[str, bool], bias: float,
                 range_mode: str = "filtered") -> AnyAmberOptions:
         base = AnyAmberOptions(range_mode=range_mode)
-        return replace(base, pgo=replace(base.pgo, bias=bias), **stages)
+        flags: dict[str, Any] = dict(stages)
+        return replace(base, pgo=replace(base.pgo, bias=bias), **flags)
 
     def factory(self, name: str, case: Any, bias: float) -> Callable[[], AnyAmberTracker]:
         variant, stages = _parse(name)

@@ -23,6 +23,7 @@ import time
 from collections.abc import Sequence as Seq
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -120,8 +121,10 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
     seeds = BENCH_SEEDS
     mrclam_s = 300.0
     if quick:
-        frames, seeds, mrclam_s = 40, BENCH_SEEDS[:1], 60.0
-        robots, sinkhorn_iters = [r for r in robots if r in (8, 16)] or list(robots), (3, 10, 100)
+        frames, mrclam_s = 40, 60.0
+        seeds = BENCH_SEEDS[:1]  # type: ignore[assignment]
+        robots = [r for r in robots if r in (8, 16)] or list(robots)
+        sinkhorn_iters = (3, 10, 100)
     ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
     net = MatchingNetwork.from_checkpoint(ckpt) if any(
         not m.startswith(("handcraft", "truth")) for m in methods) else None
@@ -172,9 +175,9 @@ def markdown_tables(res: dict) -> str:
     lines += ["", "| method | " + " | ".join(f"{n} robots ms (cpu ms)" for n in sims) + " |",
               "|" + "---|" * (len(sims) + 1)]
     for m in methods:
-        cells = [get[(m, "sim-cluttered", n)] for n in sims]
+        timing: list[dict[str, Any]] = [get[(m, "sim-cluttered", n)] for n in sims]
         lines.append(f"| {m} | " + " | ".join(
-            f"{c['ms_per_frame']:.1f} ({c.get('cpu_ms_per_frame', 0.0):.1f})" for c in cells)
+            f"{c['ms_per_frame']:.1f} ({c.get('cpu_ms_per_frame', 0.0):.1f})" for c in timing)
             + " |")
     if res.get("sinkhorn"):
         its = sorted({r["sinkhorn_iters"] for r in res["sinkhorn"]})

@@ -24,6 +24,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -114,6 +115,7 @@ def pick_threshold(net: MatchingNetwork, val: MatchDataset, idx: list[np.ndarray
         for i in idx:
             x = val.batch(i, 3)
             out = net(x, "compact")
+            assert x.labels is not None
             lab = torch.where(x.cand_mask[:, 0], x.labels[:, 0], torch.full_like(x.labels[:, 0],
                                                                                   -2))
             for t, th in enumerate(THRESHOLDS):
@@ -152,7 +154,7 @@ def train(cfg: TrainConfig, model: MatchingConfig | None = None, out: str | Path
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(cfg, s))
     fast = net.with_config(sinkhorn_iters=cfg.train_iters)
-    hist = {"step": [], "train_loss": [], "val_loss": [], "seconds": [],
+    hist: dict[str, Any] = {"step": [], "train_loss": [], "val_loss": [], "seconds": [],
             "data_seconds": time.perf_counter() - t_start}
     best, best_state, running = float("inf"), None, []
     hist["initial_val_loss"] = _val_loss(net, val_ds, vidx)
@@ -160,7 +162,7 @@ def train(cfg: TrainConfig, model: MatchingConfig | None = None, out: str | Path
         w = int(rng.choice([1, 3, 5], p=[0.2, 0.5, 0.3]))
         x = train_ds.batch(rng.integers(0, len(train_ds), cfg.batch), w)
         outs = fast.run(x, ("split", "compact", "sequential"))
-        loss = sum(o["loss"] for o in outs)
+        loss: torch.Tensor = torch.stack([o["loss"] for o in outs]).sum()
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -245,7 +247,8 @@ def finetune_matcher(net: MatchingNetwork, seqs: list, steps: int = 100, lr: flo
     losses = []
     for _ in range(steps):
         x = ds.batch(rng.integers(0, len(ds), min(batch, len(ds))), net.config.window)
-        loss = sum(o["loss"] for o in fast.run(x, ("split", "compact", "sequential")))
+        loss = torch.stack([o["loss"] for o in fast.run(x, ("split", "compact",
+                                                             "sequential"))]).sum()
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)

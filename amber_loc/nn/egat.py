@@ -526,8 +526,9 @@ def _add_bearing_terms(problem: Problem, prior: np.ndarray, h: np.ndarray,
     proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
     info = proj / (np.maximum(d, 0.3) * GN_BEARING_SIGMA)[:, None, None] ** 2
     lateral = d[:, None] * (w - u)
-    np.add.at(h, (tgt, slice(0, 3), slice(0, 3)), info)
-    np.add.at(g, (tgt, slice(0, 3)), np.einsum("eij,ej->ei", info, lateral))
+    np.add.at(h, (tgt, slice(0, 3), slice(0, 3)), info)  # type: ignore[arg-type]
+    np.add.at(g, (tgt, slice(0, 3)),  # type: ignore[arg-type]
+              np.einsum("eij,ej->ei", info, lateral))
 
 
 def gauss_newton_hint(problem: Problem) -> tuple[np.ndarray, np.ndarray]:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -148,7 +149,7 @@ class AnyAmberTracker(PGOTracker):
         self.model = AnyAmberModel.from_checkpoint() if model is None else model
         self.model.eval()
         self.aopt = AnyAmberOptions() if options is None else options
-        self._stream = None
+        self._stream: Any = None  # a RangeStream while the GRU stage runs
         self.record = False  # keep each frame's EGAT-input problems in ``recorded`` (training)
         self.recorded: list[Problem] = []
         self.matcher_net = self.model.matcher  # the model's own (fine-tuned) matcher, if any
@@ -193,8 +194,8 @@ class AnyAmberTracker(PGOTracker):
         with torch.no_grad():
             poses, var = egat_forward(self.model, self._egat_inputs(problems))
         out = []
-        for prob, p, s in zip(problems, poses, var):
-            p, s = p.double().numpy(), s.double().numpy()
+        for prob, pt, st in zip(problems, poses, var):
+            p, s = pt.double().numpy(), st.double().numpy()
             if not (np.isfinite(p).all() and np.isfinite(s).all()) or prob.range_i.size == 0:
                 out.append(prob)  # no range: nothing fixes the scale EGAT corrects against
                 continue
@@ -248,7 +249,8 @@ class AnyAmberTracker(PGOTracker):
                              lr=lr)
         info = finetune(self.model, seq, replace(self.aopt, gru=self.aopt.gru), cfg,
                         log=lambda _: None)
-        losses = [x for r in info["egat_mse"] for x in r]  # type: ignore[union-attr]
+        rounds: list[list[float]] = info["egat_mse"]  # type: ignore[assignment]
+        losses = [x for r in rounds for x in r]
         return float(losses[-1]) if losses else float("nan")
 
     # -- the frame ------------------------------------------------------------------------------
@@ -333,5 +335,5 @@ def update_many(trackers: list[AnyAmberTracker],
         elif a.egat:
             res = [t._write(p) for t, p in zip(trackers, problems)]
     info = {"association": first.opt.association, "stages": a.stages, "batched": len(frames)}
-    return [Estimate(f.time, r.copy(), *out, dict(info))
+    return [Estimate(f.time, r.copy(), out[0], out[1], out[2], dict(info))
             for f, r, out in zip(frames, refs, res)]

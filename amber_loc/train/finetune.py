@@ -195,6 +195,7 @@ def rpgo_differentiable(tracker: AnyAmberTracker, problems: list[Problem],
 def _trusted(p: Problem, max_error: float) -> np.ndarray:
     """(B, 4) loss mask: observable entries of robots whose prior is within ``max_error`` m of
     the truth (a prior on the wrong side of a mirror ambiguity teaches nothing local)."""
+    assert p.truth is not None, "recorded problems carry their truth"
     near = np.linalg.norm(np.asarray(p.prior)[:, :3] - p.truth[:, :3], axis=1) <= max_error
     return np.asarray(p.observable, bool) & near[:, None]
 

@@ -137,7 +137,7 @@ def evaluate_range_windows(model: RangeFilter, data: RangeWindows, batch_size: i
     """Mean eq.-6 loss and RMSE raw / filtered (all, LOS, NLOS) over valid window entries."""
     model.eval()
     loss_sum, n_sum = 0.0, 0
-    sq = {"raw": [], "filt": []}
+    sq: dict[str, list[Tensor]] = {"raw": [], "filt": []}
     nl: list[Tensor] = []
     with torch.no_grad():
         for lo in range(0, len(data), batch_size):

@@ -111,8 +111,13 @@ def tracker_problems(seq: Sequence, stride: int = 4, warmup: int = 10) -> list[P
     return out
 
 
+def _problem_truth(p: Problem) -> np.ndarray:
+    assert p.truth is not None, "report problems carry their truth"
+    return p.truth
+
+
 def _errors(problems: list[Problem], poses: np.ndarray) -> float:
-    errs = [position_errors(poses[k, :p.num_base], p.truth, p.observable)
+    errs = [position_errors(poses[k, :p.num_base], _problem_truth(p), p.observable)
             for k, p in enumerate(problems)]
     return float(np.mean(np.concatenate(errs))) if errs else float("nan")
 
