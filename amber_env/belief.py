@@ -13,7 +13,7 @@ import numpy as np
 
 from .geometry import world_to_body
 
-__all__ = ["Belief", "neighbour_features", "NEIGHBOUR_FEATURES"]
+__all__ = ["Belief", "neighbour_features", "neighbour_order", "NEIGHBOUR_FEATURES"]
 
 NEIGHBOUR_FEATURES = 5  # dx, dy, dz (observer body frame), distance, present mask
 
@@ -54,6 +54,37 @@ class Belief:
         return self.position[idx, idx], self.yaw[idx, idx]
 
 
+def _nearest(belief: Belief, kk: int, max_range: float):
+    """For ``kk <= N - 1`` slots: order (N, kk), its flat index into (N, N) arrays, presence
+    (N, kk), rel (N, N, 3), dist (N, N) and the observers' own yaw (N,)."""
+    n = belief.position.shape[0]
+    own_p, own_y = belief.own()
+    rel = belief.position - own_p[:, None, :]
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel))
+    usable = belief.valid & (dist <= max_range)
+    np.fill_diagonal(usable, False)
+    order = np.argsort(np.where(usable, dist, np.inf), axis=1, kind="stable")[:, :kk]
+    flat = (order + n * np.arange(n)[:, None]).ravel()
+    present = usable.reshape(-1)[flat].reshape(n, kk)
+    return order, flat, present, rel, dist, own_y
+
+
+def neighbour_order(belief: Belief, k: int, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which robot fills each of the ``k`` neighbour slots of each observer: the nearest usable
+    believed robots first (valid, within ``max_range``, not itself; ties in index order), the
+    order :func:`neighbour_features` uses.
+
+    Returns (N, k) robot indices and (N, k) presence; absent slots hold index 0.
+    """
+    n = belief.position.shape[0]
+    order = np.zeros((n, k), np.int64)
+    present = np.zeros((n, k), bool)
+    if k and n >= 2:
+        kk = min(k, n - 1)
+        order[:, :kk], _, present[:, :kk], *_ = _nearest(belief, kk, max_range)
+    return order, present
+
+
 def neighbour_features(belief: Belief, k: int, max_range: float) -> np.ndarray:
     """The ``k`` nearest believed neighbours of each observer, in its body frame.
 
@@ -64,17 +95,9 @@ def neighbour_features(belief: Belief, k: int, max_range: float) -> np.ndarray:
     out = np.zeros((n, k, NEIGHBOUR_FEATURES), np.float32)
     if k == 0 or n < 2:
         return out
-    own_p, own_y = belief.own()
-    rel = belief.position - own_p[:, None, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel))
-    usable = belief.valid & (dist <= max_range)
-    np.fill_diagonal(usable, False)
     kk = min(k, n - 1)
-    order = np.argsort(np.where(usable, dist, np.inf), axis=1, kind="stable")[:, :kk]
-    flat = (order + n * np.arange(n)[:, None]).ravel()
-    present = usable.reshape(-1)[flat].reshape(n, kk)
-    body = world_to_body(rel.reshape(-1, 3)[flat].reshape(n, kk, 3), own_y)
-    out[:, :kk, :3] = body
+    _, flat, present, rel, dist, own_y = _nearest(belief, kk, max_range)
+    out[:, :kk, :3] = world_to_body(rel.reshape(-1, 3)[flat].reshape(n, kk, 3), own_y)
     out[:, :kk, 3] = dist.reshape(-1)[flat].reshape(n, kk)
     out[:, :kk, 4] = 1.0
     out[:, :kk] *= present[..., None]

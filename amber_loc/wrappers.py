@@ -38,7 +38,7 @@ import gymnasium
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from amber_env.belief import Belief
+from amber_env.belief import Belief, neighbour_order
 from amber_env.geometry import wrap_angle
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
@@ -300,7 +300,7 @@ class LocalizationWrapper(BaseParallelWrapper):
         out = np.zeros((n, cov_feature_count(k)), np.float32)
         out[:, 0], out[:, 1] = std[rows, rows], std[:, 0]
         if k:
-            order, present = _neighbour_order(belief, k, u.cfg.task.observe_range)
+            order, present = neighbour_order(belief, k, u.cfg.task.observe_range)
             out[:, 2:] = np.where(present, std[rows[:, None], order], 0.0)
         return out
 
@@ -329,22 +329,3 @@ class LocalizationWrapper(BaseParallelWrapper):
         self.finetune_log.append({"step": float(self._steps), "rmse_m": rmse,
                                   "loss": float(loss) if loss is not None else float("nan")})
         self._err_since = []
-
-
-def _neighbour_order(belief: Belief, k: int, max_range: float) -> tuple[np.ndarray, np.ndarray]:
-    """The robot index and presence of each neighbour slot, as
-    :func:`amber_env.belief.neighbour_features` orders them: (N, k) each."""
-    n = belief.position.shape[0]
-    own_p, _ = belief.own()
-    rel = belief.position - own_p[:, None, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel))
-    usable = belief.valid & (dist <= max_range)
-    np.fill_diagonal(usable, False)
-    kk = min(k, n - 1)
-    order = np.argsort(np.where(usable, dist, np.inf), axis=1, kind="stable")[:, :kk]
-    present = np.take_along_axis(usable, order, 1)
-    if kk < k:
-        pad = np.zeros((n, k - kk), bool)
-        order = np.concatenate([order, np.zeros((n, k - kk), int)], 1)
-        present = np.concatenate([present, pad], 1)
-    return order, present
