@@ -39,11 +39,10 @@ import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from amber_env.belief import Belief, neighbour_order
-from amber_env.geometry import wrap_angle
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
-from .problem import REF_MAP
 from .trackers.base import Estimate, sanitize
+from .trackers.oracle import truth_in_views, truth_views
 
 __all__ = ["LocalizationWrapper", "NoisyOracleTracker", "get_tracker", "TRACKERS",
            "COV_CLIP", "cov_feature_count", "truth_in_views"]
@@ -87,14 +86,8 @@ class NoisyOracleTracker:
     def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
         if truth is None:
             raise ValueError("NoisyOracleTracker.update needs truth=GroundTruth")
-        world = np.column_stack([truth.position, truth.yaw])
-        n = world.shape[0]
-        if frame.layout.num_anchors > 0:
-            refs = np.array([REF_MAP])
-        else:
-            refs = np.arange(n) if self.decentralized else np.array([0])
-        poses = truth_in_views(world, refs)
-        own = _reference_mask(refs, n)  # the reference of a robot-frame view is exact
+        refs, poses = truth_views(frame, truth, self.decentralized)
+        own = _reference_mask(refs, poses.shape[1])  # the reference of a robot-frame view is exact
         noise = self._rng.normal(size=poses.shape) * self.sigma
         noise[own] = 0.0
         var = np.maximum(self.sigma ** 2, 1e-9)
@@ -102,23 +95,6 @@ class NoisyOracleTracker:
         cov[own] = 1e-9 * np.eye(4)
         p, c, ok = sanitize(poses + noise, cov, np.ones(poses.shape[:2], bool))
         return Estimate(frame.time, refs, p, c, ok, {"association": "truth"})
-
-
-def truth_in_views(world: np.ndarray, refs: np.ndarray) -> np.ndarray:
-    """True poses (N, 4) expressed in each view's reference: (V, N, 4) (vectorized
-    :func:`~amber_loc.problem.to_reference`)."""
-    refs = np.asarray(refs)
-    out = np.repeat(np.asarray(world, float)[None], refs.size, 0)
-    robot = refs != REF_MAP
-    if robot.any():
-        ref = world[refs[robot]]
-        c, s = np.cos(ref[:, 3])[:, None], np.sin(ref[:, 3])[:, None]
-        d = world[None, :, :3] - ref[:, None, :3]
-        out[robot, :, 0] = c * d[..., 0] + s * d[..., 1]
-        out[robot, :, 1] = -s * d[..., 0] + c * d[..., 1]
-        out[robot, :, 2] = d[..., 2]
-        out[robot, :, 3] = wrap_angle(world[None, :, 3] - ref[:, None, 3])
-    return out
 
 
 def _reference_mask(refs: np.ndarray, n: int) -> np.ndarray:
