@@ -31,6 +31,7 @@ import torch
 
 from amber_env.atomic import atomic_write
 from amber_loc.nn.matching import CHECKPOINT_VERSION, MatchingConfig, MatchingNetwork
+from amber_loc.train.optim import clipped_step
 
 from .data import MatchDataset, PriorNoise, simulate_corpus
 
@@ -163,12 +164,8 @@ def train(cfg: TrainConfig, model: MatchingConfig | None = None, out: str | Path
         x = train_ds.batch(rng.integers(0, len(train_ds), cfg.batch), w)
         outs = fast.run(x, ("split", "compact", "sequential"))
         loss: torch.Tensor = torch.stack([o["loss"] for o in outs]).sum()
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
+        running.append(clipped_step(opt, loss, net.parameters(), 5.0))
         sched.step()
-        running.append(float(loss.detach()))
         timeout = time.perf_counter() - t_start > cfg.time_limit_s
         if step % cfg.val_every == 0 or step == cfg.steps or timeout:
             vl = _val_loss(net, val_ds, vidx)
@@ -249,11 +246,7 @@ def finetune_matcher(net: MatchingNetwork, seqs: list, steps: int = 100, lr: flo
         x = ds.batch(rng.integers(0, len(ds), min(batch, len(ds))), net.config.window)
         loss = torch.stack([o["loss"] for o in fast.run(x, ("split", "compact",
                                                              "sequential"))]).sum()
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
-        losses.append(float(loss.detach()))
+        losses.append(clipped_step(opt, loss, net.parameters(), 5.0))
     net.eval()
     return {"loss_first": losses[0], "loss_last": float(np.mean(losses[-10:])),
             "steps": float(steps), "items": float(len(ds))}

@@ -41,6 +41,8 @@ from amber_loc.nn.egat import HeteroEGAT, batch_graphs, graph_from_problem
 from amber_loc.nn.range_filter import DEFAULT_LAMBDA_D
 from amber_loc.problem import REF_MAP, Problem, build_problem
 
+from .optim import clipped_step
+
 __all__ = ["PriorNoise", "EGATSample", "EGATLossWeights", "noisy_prior", "sample_from_problem",
            "problems_from_sequence", "build_egat_samples", "collate_samples", "pose_loss",
            "egat_refine", "position_errors", "train_egat_epoch", "evaluate_egat"]
@@ -299,11 +301,7 @@ def train_egat_epoch(model: HeteroEGAT, opt: torch.optim.Optimizer, samples: lis
         x, e = batch["x"], batch["e"]
         assert isinstance(x, dict) and isinstance(e, dict)
         loss, _ = pose_loss(model(x, e), batch, weights)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
-        opt.step()
-        total, count = total + float(loss.detach()), count + 1
+        total, count = total + clipped_step(opt, loss, model.parameters(), clip), count + 1
     return total / max(count, 1)
 
 

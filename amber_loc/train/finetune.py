@@ -35,6 +35,7 @@ from ..pgo import LMOptions, PosePrior, solve_pgo
 from ..problem import REF_MAP, Problem, batch_problems, to_reference
 from ..trackers.anyamber import AnyAmberOptions, AnyAmberTracker, egat_forward
 from ..trackers.pgo import batch_factors, single_thread
+from .optim import clipped_step
 
 __all__ = ["FinetuneConfig", "finetune", "pose_losses", "rpgo_differentiable",
            "record_problems"]
@@ -225,10 +226,7 @@ def _egat_step(tracker: AnyAmberTracker, opt: torch.optim.Optimizer, problems: l
     loss = loss + mse
     if not torch.isfinite(loss):
         return float("nan")  # a degenerate batch: skip, keep the weights
-    opt.zero_grad()
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(tracker.model.egat.parameters(), 1.0)
-    opt.step()
+    clipped_step(opt, loss, tracker.model.egat.parameters(), 1.0)
     return float(mse.detach())
 
 

@@ -27,6 +27,8 @@ from amber_loc.data.sequence import Sequence
 from amber_loc.nn.range_filter import RangeFilter, range_nll
 from amber_loc.nn.range_stream import filter_sequence, sensor_ids
 
+from .optim import clipped_step
+
 __all__ = ["RangeWindows", "range_windows", "sequence_windows", "train_range_epoch",
            "evaluate_range_windows", "finetune_range_filter", "range_rmse"]
 
@@ -124,11 +126,7 @@ def train_range_epoch(model: RangeFilter, opt: torch.optim.Optimizer, data: Rang
         if max_batches is not None and count >= max_batches:
             break
         loss = _loss(model, data.take(order[lo:lo + batch_size]))
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
-        opt.step()
-        total, count = total + float(loss.detach()), count + 1
+        total, count = total + clipped_step(opt, loss, model.parameters(), clip), count + 1
     return total / max(count, 1)
 
 
@@ -215,11 +213,7 @@ def finetune_range_filter(model: RangeFilter, seq: Sequence, steps: int = 200,
     for k in range(steps):
         idx = torch.as_tensor(rng.choice(n_windows, batch, replace=False))
         loss = _loss(m, data.take(idx))
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(m.parameters(), 5.0)
-        opt.step()
-        first = float(loss.detach()) if k == 0 else first
-        last = float(loss.detach())
+        last = clipped_step(opt, loss, m.parameters(), 5.0)
+        first = last if k == 0 else first
     m.eval()
     return m, {"loss_first": first, "loss_last": last, "steps": float(steps)}
