@@ -7,7 +7,6 @@ happen only when a command runs.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 __all__ = ["add_agent_commands"]
@@ -18,11 +17,8 @@ def _split(text: str | None) -> list[str]:
 
 
 def _write_json(obj: dict, path: str | None) -> None:
-    from amber_env.atomic import atomic_write_text
-    text = json.dumps(obj, indent=2)
-    if path:
-        atomic_write_text(path, text + "\n")
-    print(text)
+    from amber_env.atomic import write_json
+    print(write_json(obj, path))
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

@@ -3,22 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from amber_env.atomic import atomic_write_text
+from amber_env.atomic import write_json
 
 __all__ = ["main", "build_parser"]
 
 
 def _write_json(obj: dict, path: str | None) -> None:
-    text = json.dumps(obj, indent=2)
-    if path:
-        atomic_write_text(path, text + "\n")
-    print(text)
+    print(write_json(obj, path))
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

@@ -3,12 +3,14 @@ so no half-written checkpoint, shard, table or frame survives a crash."""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
-__all__ = ["atomic_write", "atomic_write_text"]
+__all__ = ["atomic_write", "atomic_write_text", "write_json"]
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
@@ -34,3 +36,11 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     def write(tmp: Path) -> None:
         tmp.write_text(text)
     return atomic_write(path, write)
+
+
+def write_json(obj: Any, path: str | os.PathLike[str] | None = None, indent: int = 2) -> str:
+    """``obj`` as indented JSON text, also written atomically to ``path`` when given."""
+    text = json.dumps(obj, indent=indent)
+    if path:
+        atomic_write_text(path, text + "\n")
+    return text

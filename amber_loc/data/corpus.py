@@ -64,7 +64,7 @@ import yaml
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from amber_env.atomic import atomic_write_text
+from amber_env.atomic import write_json
 from amber_env.config import from_dict
 
 from .generator import GeneratorConfig, describe, random_scene, scene_rng, trajectory_seed
@@ -244,7 +244,7 @@ def _clean_temporaries(shard_dir: Path) -> None:
 
 
 def _write_json_atomic(obj: Mapping[str, Any], path: Path) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=False) + "\n")
+    write_json(obj, path, indent=1)
 
 
 def read_manifest(corpus_dir: str | os.PathLike) -> dict[str, Any]:

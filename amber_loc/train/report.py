@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from amber_env.atomic import write_json
 from amber_loc.data.scenes import list_scenes, simulate
 from amber_loc.data.sequence import Sequence
 from amber_loc.nn.egat import HeteroEGAT
@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         rep["egat"] = egat_report(egat, scenes, args.frames)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
+    write_json(rep, out / "report.json", indent=1)  # atomic: no half-written report
     (out / "report.md").write_text(_markdown(rep))
     print(_markdown(rep))
     return 0
