@@ -16,7 +16,7 @@ from agents.train import make_env_fn, make_model, make_vec_env, train
 from agents.vec_env import SwarmVecEnv, obs_dim
 from amber.cli import main as cli_main
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # conftest
 
 
 def _tiny(tmp_path, **kw):

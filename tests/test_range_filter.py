@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -212,13 +211,6 @@ def make_task(
     return meas, mask, tx, rx, truth[:, -1]
 
 
-@pytest.fixture
-def one_thread() -> Iterator[None]:
-    """Tiny GRU on a shared CPU: intra-op threads only spin-wait (10x slower under load)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def train(embeddings: bool, steps: int = 120) -> tuple[float, float, float, float, float]:
@@ -250,7 +242,7 @@ def train(embeddings: bool, steps: int = 120) -> tuple[float, float, float, floa
     return raw_mae, mae0, mae1, nll0, nll1
 
 
-def test_learning_removes_noise_and_pair_bias(one_thread: None) -> None:
+def test_learning_removes_noise_and_pair_bias(torch_one_thread: None) -> None:
     raw_mae, mae0, mae_on, nll0, nll1 = train(embeddings=True)
     # raw ~0.18 m (bias + noise); filtered ~0.04 m after 120 Adam steps
     assert mae_on < 0.5 * raw_mae, (raw_mae, mae0, mae_on)

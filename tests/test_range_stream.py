@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -13,13 +12,7 @@ from amber_loc.data.scenes import simulate
 from amber_loc.nn.range_filter import RangeFilter, RangeFilterConfig
 from amber_loc.nn.range_stream import RangeStream, filter_sequence
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")  # conftest
 
 
 @pytest.fixture(scope="module")
