@@ -90,10 +90,7 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     seq, name = _finetune_sequences(args)
     model = AnyAmberModel() if args.scratch else AnyAmberModel.from_checkpoint(args.checkpoint)
     cfg = FinetuneConfig(rounds=args.rounds, epochs=args.epochs, seed=args.seed)
-    opts = AnyAmberMethods.options({}, calibrate(seq).bias)
-    from dataclasses import replace
-    opts = replace(opts, pgo=replace(opts.pgo, association="truth"))
-    info = finetune(model, seq, opts, cfg)
+    info = finetune(model, seq, AnyAmberMethods.options({}, calibrate(seq).bias), cfg)
     model.save(args.out, case=name, scratch=bool(args.scratch))
     print(f"fine-tuned on {name} ({len(seq)} frames) in {info['seconds']:.0f} s -> {args.out}")
     return 0

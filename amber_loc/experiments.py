@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
-from dataclasses import replace
 from typing import Any
 
 from .data.scenes import load_scene, rollout
@@ -50,12 +49,11 @@ def finetune_curve(scenes: Seq[str], counts: Seq[int] = (1, 2, 3, 4, 5),
         pool = finetune_trajectories(scene, max(counts))
         bias = calibrate(pool[0]).bias
         opts = AnyAmberMethods.options(ABLATIONS["full"], bias)
-        train_opts = replace(opts, pgo=replace(opts.pgo, association="truth"))
         for k in counts:
             for init in ("pretrained", "scratch"):
                 model = (AnyAmberModel() if init == "scratch"
                          else AnyAmberModel.from_checkpoint(pretrained))
-                finetune(model, pool[:k], train_opts, config, log=lambda s: None)
+                finetune(model, pool[:k], opts, config, log=lambda s: None)
                 rmse = frame_errors(run_tracker(AnyAmberTracker(model, opts), test), test).rmse
                 rows.append({"scene": scene, "trajectories": int(k), "init": init,
                              "rmse_m": float(rmse)})

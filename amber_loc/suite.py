@@ -106,8 +106,6 @@ def real_cases(spec: str, max_frames: int | None = None,
 
 def _factory(method: str, case: EvalCase, cal: Calibration, anyamber: Any):
     if is_anyamber(method):
-        if anyamber is None:
-            anyamber = AnyAmberMethods()
         return anyamber.factory(method, case, cal.bias)
     factory = METHODS[method][0]
     return lambda: factory(cal)
@@ -117,7 +115,7 @@ def _applicable(method: str, seq: Sequence) -> bool:
     return True if is_anyamber(method) else METHODS[method][1](seq)
 
 
-def _run_method(method: str, case: EvalCase, cal: Calibration, anyamber: Any = None):
+def _run_method(method: str, case: EvalCase, cal: Calibration, anyamber: Any):
     make = _factory(method, case, cal, anyamber)
     t0 = time.perf_counter()
     estimates = run_tracker(make(), case.test)

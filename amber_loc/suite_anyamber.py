@@ -80,9 +80,8 @@ class AnyAmberMethods:
             model.attach_matcher()  # the shipped matching network, tuned with the rest
         if variant != "anyamber-pre" and not (variant == "anyamber" and self.checkpoint):
             self.log(f"  {case.name}: fine-tuning {variant} on {len(case.finetune)} frames")
-            opts = self._options(ABLATIONS["full"], bias)
-            train_opts = replace(opts, pgo=replace(opts.pgo, association="truth"))
-            self.info[key] = finetune(model, case.finetune, train_opts, self.config,
+            self.info[key] = finetune(model, case.finetune,
+                                      self._options(ABLATIONS["full"], bias), self.config,
                                       log=self.log)
             if self.save_dir is not None:
                 safe = case.name.replace(":", "_").replace("#", "_")

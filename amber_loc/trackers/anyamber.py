@@ -152,8 +152,7 @@ class AnyAmberTracker(PGOTracker):
         self._stream: Any = None  # a RangeStream while the GRU stage runs
         self.record = False  # keep each frame's EGAT-input problems in ``recorded`` (training)
         self.recorded: list[Problem] = []
-        self.matcher_net = self.model.matcher  # the model's own (fine-tuned) matcher, if any
-        super().__init__(self.aopt.pgo, seed)
+        super().__init__(self.aopt.pgo, seed, matcher_net=self.model.matcher)
 
     @classmethod
     def from_checkpoint(cls, path: str | None = None, options: AnyAmberOptions | None = None,
@@ -247,8 +246,8 @@ class AnyAmberTracker(PGOTracker):
         seq = Sequence.from_frames("online", list(frames), list(truths), {"kind": "online"})
         cfg = FinetuneConfig(range_steps=0, rounds=1, epochs=epochs, max_problems=max_problems,
                              lr=lr)
-        info = finetune(self.model, seq, replace(self.aopt, gru=self.aopt.gru), cfg,
-                        log=lambda _: None)
+        info = finetune(self.model, seq, self.aopt, cfg, log=lambda _: None,
+                        truth_association=False)
         rounds: list[list[float]] = info["egat_mse"]  # type: ignore[assignment]
         losses = [x for r in rounds for x in r]
         return float(losses[-1]) if losses else float("nan")

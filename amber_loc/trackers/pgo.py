@@ -31,6 +31,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -190,9 +191,11 @@ class PGOTracker:
 
     name = "pgo"
 
-    def __init__(self, options: PGOOptions | None = None, seed: int = 0) -> None:
+    def __init__(self, options: PGOOptions | None = None, seed: int = 0,
+                 matcher_net: Any = None) -> None:
         self.opt = options or PGOOptions()
         self.seed = seed
+        self.matcher_net = matcher_net  # network for matcher-method associations (None: shipped)
         self.reset()
 
     def reset(self) -> None:
@@ -203,7 +206,6 @@ class PGOTracker:
         self.t_prev: float | None = None
         self._rng = np.random.default_rng(self.seed)
         self._matchers: dict[int, object] = {}  # per view, for matcher-method associations
-        self.matcher_net = getattr(self, "matcher_net", None)  # a network to use, if any
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots

@@ -273,15 +273,19 @@ def _tune_range_filter(model: AnyAmberModel, seq: Sequence, cfg: FinetuneConfig,
 
 def finetune(model: AnyAmberModel, seq: Sequence | list[Sequence],
              options: AnyAmberOptions | None = None, config: FinetuneConfig | None = None,
-             log: Callable[[str], None] = print) -> dict[str, object]:
+             log: Callable[[str], None] = print,
+             truth_association: bool = True) -> dict[str, object]:
     """Fine-tune ``model`` in place on the trajectory ``seq`` (or several of one deployment;
     needs ground truth); returns a summary (losses per round, seconds). See the module
-    docstring."""
+    docstring. ``truth_association``: roll out with the trajectory's true bearing association
+    (training protocol) instead of ``options``' matcher."""
     seqs = list(seq) if isinstance(seq, list | tuple) else [seq]
     if not seqs:
         raise ValueError("finetune needs at least one trajectory")
     cfg = FinetuneConfig() if config is None else config
     opts = AnyAmberOptions() if options is None else options
+    if truth_association:
+        opts = replace(opts, pgo=replace(opts.pgo, association="truth"))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
