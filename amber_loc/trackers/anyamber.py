@@ -40,7 +40,7 @@ from amber_env.measurements import GroundTruth, MeasurementFrame
 from ..model import AnyAmberModel
 from ..nn.egat import batch_graphs, graph_from_problem
 from ..problem import Problem
-from .base import Estimate, sanitize
+from .base import Estimate
 from .pgo import PGOOptions, PGOTracker, single_thread, solve_problems
 
 __all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "update_many"]
@@ -178,15 +178,14 @@ class AnyAmberTracker(PGOTracker):
         with torch.no_grad():
             value, sigma = self._stream.update(frame)
         sigma = np.maximum(np.nan_to_num(sigma, nan=1.0), self.aopt.range_sigma_floor)
-        bias = 0.0
         if self.aopt.range_mode == "raw":  # the GRU vets each raw range instead of replacing it
             raw = frame.ranges.value - self.opt.bias
             off = np.abs(raw - np.nan_to_num(value, nan=np.inf)) > self.aopt.raw_gate * sigma
             value = np.where(np.isnan(value) | off, np.nan, raw)
             sigma = np.full_like(sigma, self.opt.range_sigma)
         if self.opt.gate_sigma is None:
-            return value, sigma, bias
-        return self._gated(frame, value, sigma), sigma, bias
+            return value, sigma, 0.0  # the GRU's ranges carry no bias to subtract
+        return self._gated(frame, value, sigma), sigma, 0.0
 
     def _egat(self, problems: list[Problem]) -> list[Problem]:
         """Problems whose prior is EGAT's output (falls back to the input where not finite)."""
@@ -223,10 +222,7 @@ class AnyAmberTracker(PGOTracker):
         for v, p in enumerate(problems):
             self.poses[v][p.base_robots] = p.prior
             self.cov[v][p.base_robots] = p.prior_cov
-        valid = np.repeat(self.alive[:, None], self.poses.shape[1], 1)
-        poses, cov, valid = sanitize(self.poses.copy(), self.cov.copy(), valid)
-        self.poses[:, :, 3] = poses[:, :, 3]
-        return poses, cov, valid
+        return self._snapshot()
 
     def _timed(self, name: str, t0: float) -> float:
         t1 = time.perf_counter()
@@ -244,8 +240,8 @@ class AnyAmberTracker(PGOTracker):
             return float("nan")
         frames, truths = zip(*buffer)
         seq = Sequence.from_frames("online", list(frames), list(truths), {"kind": "online"})
-        cfg = FinetuneConfig(range_steps=0, rounds=1, epochs=epochs, max_problems=max_problems,
-                             lr=lr)
+        cfg = FinetuneConfig(range_steps=0, matcher_steps=0, rounds=1, epochs=epochs,
+                             max_problems=max_problems, lr=lr)
         info = finetune(self.model, seq, self.aopt, cfg, log=lambda _: None,
                         truth_association=False)
         rounds: list[list[float]] = info["egat_mse"]  # type: ignore[assignment]

@@ -391,6 +391,11 @@ class PGOTracker:
             good = np.isfinite(c).all((-1, -2))
             self.cov[v][prob.base_robots] = np.where(good[:, None, None], c,
                                                      self.cov[v][prob.base_robots])
+        return self._snapshot()
+
+    def _snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sanitized copies of the state (every robot of a live view valid); the state keeps
+        the wrapped yaws."""
         valid = np.repeat(self.alive[:, None], self.poses.shape[1], 1)
         poses, cov_out, valid = sanitize(self.poses.copy(), self.cov.copy(), valid)
         self.poses[:, :, 3] = poses[:, :, 3]
