@@ -30,8 +30,13 @@ from .data.sequence import Sequence
 from .problem import REF_MAP, build_problem, to_reference
 from .trackers.base import Estimate, Tracker
 
-__all__ = ["run_tracker", "FrameErrors", "frame_errors", "score", "markdown_table",
+__all__ = ["file_stem", "run_tracker", "FrameErrors", "frame_errors", "score", "markdown_table",
            "plot_trajectories", "plot_errors"]
+
+
+def file_stem(case_name: str) -> str:
+    """A case name (``real:kind#k``) as a file-name stem."""
+    return case_name.replace(":", "_").replace("#", "_")
 
 
 def run_tracker(tracker: Tracker, seq: Sequence, start: int = 0) -> list[Estimate]:

@@ -31,7 +31,14 @@ from amber_env.atomic import atomic_write_text
 
 from .crlb import sequence_crlb
 from .data.sequence import Sequence
-from .evaluate import frame_errors, markdown_table, plot_errors, plot_trajectories, run_tracker
+from .evaluate import (
+    file_stem,
+    frame_errors,
+    markdown_table,
+    plot_errors,
+    plot_trajectories,
+    run_tracker,
+)
 from .suite_anyamber import AnyAmberMethods, is_anyamber
 from .trackers import EKFOptions, EKFTracker, OracleTracker, PGOOptions, PGOTracker, Tracker
 
@@ -153,7 +160,7 @@ def run_suite(cases: Seq[EvalCase], methods: Seq[str], plot_dir: Path | None = N
                          "calibrated_bias_m": cal.bias})
             log(f"  {case.name}: {m} rmse {errs[m].rmse:.3f} m ({sec:.1f} s)")
         if plot_dir is not None and ests:
-            safe = case.name.replace(":", "_").replace("#", "_")
+            safe = file_stem(case.name)
             plot_trajectories(case.test, ests, Path(plot_dir) / f"{safe}_trajectory.png")
             plot_errors(errs, case.test.arrays["time"], Path(plot_dir) / f"{safe}_error.png",
                         title=case.name)

@@ -22,6 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from .evaluate import file_stem
 from .model import AnyAmberModel
 from .trackers.anyamber import ABLATIONS, AnyAmberOptions, AnyAmberTracker
 from .train.finetune import FinetuneConfig, finetune
@@ -84,8 +85,8 @@ class AnyAmberMethods:
                                       self._options(ABLATIONS["full"], bias), self.config,
                                       log=self.log)
             if self.save_dir is not None:
-                safe = case.name.replace(":", "_").replace("#", "_")
-                model.save(self.save_dir / f"{safe}-{variant}.pt", case=case.name)
+                model.save(self.save_dir / f"{file_stem(case.name)}-{variant}.pt",
+                           case=case.name)
         self._models[key] = model
         return model
 
