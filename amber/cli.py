@@ -44,8 +44,11 @@ def _cmd_bench_pgo(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_matching(args: argparse.Namespace) -> int:
-    from amber_loc.matching.bench import run_matching_bench
-    res = run_matching_bench(checkpoint=args.checkpoint, quick=args.quick)
+    from amber_loc.matching.bench import METHODS, run_matching_bench
+    methods = _split(args.methods) or list(METHODS)
+    robots = [int(x) for x in _split(args.robots)] or [4, 8, 12, 16]
+    res = run_matching_bench(methods=methods, robots=robots, checkpoint=args.checkpoint,
+                             quick=args.quick, extras=not args.no_extras)
     _write_json(res, args.json)
     return 0
 
@@ -145,14 +148,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="amber", description="AnyAmber Gym command line")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="run the main job: a swarm episode, sensor summary, GIF")
-    d.add_argument("--scenario", default="cluttered_lab")
+    d.add_argument("--scenario", default="anchored_lab")
     d.add_argument("--steps", type=int, default=200)
     d.add_argument("--robots", type=int, default=None)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", default="out/demo")
     d.add_argument("--gif-every", type=int, default=2, help="keep every k-th frame in the GIF")
-    d.add_argument("--tracker", default="anyamber",
-                   help="tracker in the loop: oracle, noisy-oracle, ekf, pgo, anyamber")
+    d.add_argument("--tracker", default="anyamber:range_mode=raw",
+                   help="tracker in the loop: oracle, noisy-oracle, ekf, pgo, anyamber, with "
+                        "options as name:key=value (as amber evaluate)")
     d.add_argument("--policy", default=None, help="SB3 zip (default: the shipped policy)")
     d.set_defaults(func=_cmd_demo)
     b = sub.add_parser("bench", help="benchmarks (JSON out)")
@@ -174,6 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--json", default=None)
     bm.add_argument("--quick", action="store_true", help="short sequences, 8 and 16 robots")
     bm.add_argument("--checkpoint", default=None, help="default: the shipped matching.pt")
+    bm.add_argument("--methods", default=None, help="comma list (default: every method)")
+    bm.add_argument("--robots", default=None, help="comma list (default: 4,8,12,16)")
+    bm.add_argument("--no-extras", action="store_true",
+                    help="skip the Sinkhorn sweep and the tight-prior rows")
     bm.set_defaults(func=_cmd_bench_matching)
     bt = bsub.add_parser("tracker", help="AnyAmber ms per module and frame (Table IV)")
     bt.add_argument("--json", default=None)
@@ -210,6 +218,10 @@ def build_parser() -> argparse.ArgumentParser:
     xc.add_argument("--epochs", type=int, default=4)
     xc.add_argument("--json", default=None)
     xc.set_defaults(func=_cmd_experiment_curve)
+    xr = xsub.add_parser("robots", help="EGAT trained on 3/6/9/12/3-12 robots, tested on 3-16 "
+                         "(Fig. 8); options: python -m amber_loc.experiment_robots --help",
+                         add_help=False)
+    xr.add_argument("rest", nargs=argparse.REMAINDER)  # main() hands these to its own parser
     data = sub.add_parser("data", help="datasets")
     dsub = data.add_subparsers(dest="data", required=True)
     dg = dsub.add_parser("generate", help="write the pretraining corpus (deterministic shards)")
@@ -240,6 +252,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:2] == ["experiment", "robots"]:  # its own parser takes every further option
+        from amber_loc.experiment_robots import cli
+        return cli(argv[2:])
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))

@@ -1,8 +1,11 @@
 """The main job (``make demo`` / ``amber demo``).
 
 Runs the shipped formation policy (``agents/checkpoints/formation_oracle.zip``; scripted
-controllers when it is missing) in a cluttered scene with a tracker in the loop
-(``tracker``, default ``pgo``): every robot acts on its own tracker view. Prints what every
+controllers when it is missing) in a cluttered scene (default ``anchored_lab``: the cluttered
+lab with four wall anchors) with a tracker in the loop (``tracker``, a spec as in ``amber
+evaluate``; default ``anyamber:range_mode=raw``, the shipped AnyAmber tracker with GRU-vetted
+raw ranges, which the controller tolerates better than the filtered ones): every robot acts on
+its own tracker view. Prints what every
 sensor produced against the ground truth (per-sensor summary), the tracker's RMSE beside PGO and
 the oracle (run passively on the same frames), the task outcome, and writes a GIF and a PNG of
 the run with truth, view-0 estimates and covariance ellipses.
@@ -117,15 +120,17 @@ def _policy_runner(policy: str | Path | None) -> Any:
     return PolicyRunner(path)
 
 
-def main(scenario: str = "cluttered_lab", steps: int = 200, num_robots: int | None = None,
+def main(scenario: str = "anchored_lab", steps: int = 200, num_robots: int | None = None,
          out_dir: str | Path = "out/demo", seed: int = 0, gif_every: int = 2,
-         tracker: str = "anyamber", policy: str | Path | None = None) -> dict[str, Any]:
+         tracker: str = "anyamber:range_mode=raw",
+         policy: str | Path | None = None) -> dict[str, Any]:
     """Run one episode of the shipped formation policy with ``tracker`` in the loop; print and
     return the sensor summary, the RMSE of ``tracker`` beside PGO and the oracle and the task
     outcome; write ``demo.gif`` and ``final.png`` (truth, estimates, covariance ellipses)."""
     import torch
 
     from agents.demo_loop import TrackerPanel, overlay_in_world
+    from agents.evaluate import parse_tracker
     from amber_env.geometry import world_to_body
     from amber_loc.wrappers import LocalizationWrapper
     torch.set_num_threads(1)
@@ -134,8 +139,9 @@ def main(scenario: str = "cluttered_lab", steps: int = 200, num_robots: int | No
     task = {"neighbours": runner.k_max} if runner is not None else {}
     base = swarm_v0.parallel_env(scenario, num_robots=num_robots, max_steps=steps,
                                  render_mode="rgb_array", task=task)
-    env = LocalizationWrapper(base, tracker, covariance_features=bool(runner and runner.cov),
-                              seed=seed)
+    name, kwargs = parse_tracker(tracker)
+    env = LocalizationWrapper(base, name, covariance_features=bool(runner and runner.cov),
+                              seed=seed, **kwargs)
     panel = TrackerPanel([t for t in ("pgo", "oracle") if t != tracker], seed=seed)
     obs, _ = env.reset(seed=seed)
     panel.reset()

@@ -9,8 +9,9 @@ tracker with ``needs_truth = True``); it never reaches an observation directly.
 
 Trackers by name (:func:`get_tracker`): ``oracle``, ``noisy-oracle`` (truth plus Gaussian error
 of ``sigma_m`` / ``sigma_yaw`` per view, per robot, per step; seeded from the env's reset seed),
-``ekf``, ``pgo`` and ``anyamber`` (``amber_loc.trackers.anyamber.AnyAmberTracker.from_checkpoint``,
-resolved lazily; a clear error when that module is not installed).
+``ekf``, ``pgo`` and ``anyamber`` (``amber_loc.trackers.anyamber.AnyAmberTracker``, from the
+checkpoint ``path`` (default: shipped); options ``seed`` and any field of ``AnyAmberOptions`` or
+``PGOOptions``; resolved lazily; a clear error when that module is not installed).
 
 ``infos[agent]["loc_error_m"]``: RMS position error (m, x-y-z) of the agent's view over the
 robots it estimates (its own entry excluded in robot-frame views), ``nan`` when it estimates none.
@@ -109,7 +110,20 @@ def _make_anyamber(**kw: Any) -> Any:
     except ImportError as err:
         raise ValueError("tracker 'anyamber' needs amber_loc.trackers.anyamber "
                          f"(AnyAmberTracker), which is not available here: {err}") from err
-    return mod.AnyAmberTracker.from_checkpoint(kw.pop("path", None), **kw)
+    from dataclasses import fields
+
+    from .trackers import PGOOptions
+    path, seed = kw.pop("path", None), kw.pop("seed", 0)
+    own = {f.name for f in fields(mod.AnyAmberOptions)}
+    pgo = {f.name for f in fields(PGOOptions)}
+    unknown = sorted(set(kw) - own - pgo)
+    if unknown:
+        raise ValueError(f"tracker 'anyamber': unknown options {unknown}; allowed: 'path', "
+                         f"'seed', AnyAmberOptions {sorted(own - {'pgo'})} and PGOOptions "
+                         f"{sorted(pgo)}")
+    opt = mod.AnyAmberOptions(**{k: v for k, v in kw.items() if k in own},
+                              pgo=PGOOptions(**{k: v for k, v in kw.items() if k in pgo}))
+    return mod.AnyAmberTracker.from_checkpoint(path, opt, seed=seed)
 
 
 def _make_oracle(**kw: Any) -> Any:

@@ -238,3 +238,25 @@ def test_matcher_is_fine_tuned_saved_and_used(torch_one_thread, tmp_path):
                                 for mt in tr._matchers.values())
     assert any(p is q for p, q in zip(next(iter(tr._matchers.values())).net.parameters(),
                                       back.matcher.parameters()))
+
+
+def test_egat_output_is_taken_only_on_observable_coordinates(anchored):
+    """A single-tag robot that sees no one has no observable heading: RPGO's prior keeps the
+    input heading and its variance there, and takes EGAT's value elsewhere (floored variance)."""
+    from amber_loc.problem import REF_MAP, build_problem
+    from amber_loc.trackers.anyamber import keep_unobservable
+    frame, truth = anchored.frame(5), anchored.truth(5)
+    prior = np.column_stack([truth.position, truth.yaw])
+    cov = np.tile(np.diag([0.04, 0.04, 0.04, 0.3]), (prior.shape[0], 1, 1))
+    prob = build_problem(frame, ref=REF_MAP, association=None, prior=prior, prior_cov=cov)
+    obs = prob.observable.astype(bool)
+    assert not obs[:, 3].all() and obs[:, :2].all()  # single tag, no association: yaw unseen
+    pose = prob.prior + 0.5
+    var = np.full_like(pose, 1e-6)
+    new, new_cov = keep_unobservable(prob, pose, var, floor=1e-3)
+    var_out = np.diagonal(new_cov, axis1=1, axis2=2)
+    np.testing.assert_allclose(new[obs], pose[obs])
+    np.testing.assert_allclose(new[~obs], prob.prior[~obs])
+    np.testing.assert_allclose(var_out[obs], 1e-3)
+    np.testing.assert_allclose(var_out[~obs], np.diagonal(prob.prior_cov, axis1=1,
+                                                          axis2=2)[~obs])

@@ -31,7 +31,7 @@ def test_demo_writes_gif_png_and_summary(tmp_path):
     assert 0.0 < summary["uwb"]["valid_fraction"] <= 1.0
     assert summary["camera"]["frames"] > 0
     assert summary["task"]["steps"] == 12
-    assert summary["task"]["tracker_in_loop"] == "anyamber"  # the shipped tracker by default
+    assert summary["task"]["tracker_in_loop"] == "anyamber:range_mode=raw"  # shipped, by default
 
 
 def test_cli_reports_bad_input():
@@ -52,6 +52,8 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     assert {r["method"] for r in rows} == {"oracle", "ekf"}
     _load("quickstart").main(robots=3, steps=5)
     _load("scripted_formation").main(robots=3, steps=5, out=str(tmp_path / "f.gif"))
+    rows = _load("loop_headings").main(episodes=1, steps=5, methods="pgo")
+    assert 0.0 <= rows["pgo"]["yaw_over_30deg"] <= 1.0
     for n in names:
         assert hasattr(_load(n), "main"), n
 

@@ -15,6 +15,7 @@ from amber_loc.nn.egat import (
     HeteroEGAT,
     batch_graphs,
     graph_from_problem,
+    graphs_from_problems,
     relation_key,
     segment_softmax,
 )
@@ -243,3 +244,68 @@ def test_config_validation():
         EGATConfig(max_position_correction=0.0)
     with pytest.raises(ValueError, match="at least one"):
         batch_graphs([])
+
+
+def _view_problems(n=6, frames=3):
+    """Every robot's own view (rows differ per view), priors off the truth, real bearings."""
+    rng = np.random.default_rng(3)
+    out = []
+    for frame, g, truth in _frames("open_field", frames):
+        for ref in range(min(n, frame.layout.num_robots)):
+            prior = truth + np.column_stack([rng.normal(0, 0.3, (len(truth), 3)),
+                                             rng.normal(0, 0.2, len(truth))])
+            out.append(build_problem(frame, ref, association=g.bearing_robot, prior=prior,
+                                     range_sigma=rng.uniform(0.05, 0.2, frame.ranges.value.shape),
+                                     ref_pose=np.zeros(4)))
+    return out
+
+
+def test_graphs_from_problems_equals_batched_per_problem_graphs(env_graphs):
+    """The vectorized builder gives the graphs of graph_from_problem, batched: same keys, same
+    edge indices and order, the same features."""
+    graphs, probs = env_graphs
+    for group in (probs, _view_problems(), probs[:1]):
+        x1, e1, _ = batch_graphs([graph_from_problem(p) for p in group])
+        x2, e2 = graphs_from_problems(group)
+        assert list(x1) == list(x2) and list(e1) == list(e2)
+        for k in x1:
+            torch.testing.assert_close(x2[k], x1[k], atol=1e-6, rtol=1e-6)
+        for et in e1:
+            assert torch.equal(e2[et][0], e1[et][0]), et
+            torch.testing.assert_close(e2[et][1], e1[et][1], atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="at least one"):
+        graphs_from_problems([])
+
+
+def test_inference_path_and_base_only_equal_the_autograd_path(env_graphs):
+    """Without autograd the convolutions take the sparse (EdgePlan) path and ``base_only``
+    skips the Moving outputs: the Base outputs equal the plain (autograd) forward."""
+    torch.manual_seed(0)
+    model = HeteroEGAT(EGATConfig(layers=3, correction_init_scale=1.0))
+    _, probs = env_graphs
+    for group in (probs, _view_problems()):
+        x, e = graphs_from_problems(group)
+        ref = {k: v.detach() for k, v in model(x, e).items()}
+        with torch.no_grad():
+            full = model(x, e)
+            base = model(x, e, base_only=True)
+        assert set(base) == {"base_delta", "base_pose", "base_var"}
+        for k, v in ref.items():
+            torch.testing.assert_close(full[k], v, atol=2e-5, rtol=1e-4)
+            if k in base:
+                torch.testing.assert_close(base[k], v, atol=2e-5, rtol=1e-4)
+
+
+def test_edge_gat_conv_planned_path_equals_plain():
+    from amber_loc.nn.egat import EdgePlan
+
+    torch.manual_seed(0)
+    x_src, x_dst, ei, ea = _random_graph(seed=2, n_src=9, n_dst=7, n_edge=40)
+    ei[1, ei[1] == 3] = 4  # destination 3 without edges
+    conv = EdgeGATConv((8, 4), 16, edge_dim=2, heads=3)
+    with torch.no_grad():
+        plain = conv(x_src, x_dst, ei, ea)
+        plan = EdgePlan.build(ei, 9, 7, 3)
+        fast = conv(x_src, x_dst, ei, ea, plan=plan)
+    torch.testing.assert_close(fast, plain, atol=1e-5, rtol=1e-5)
+    assert (fast[3] == 0).all()

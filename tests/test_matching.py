@@ -23,14 +23,16 @@ from amber_loc.matching.matcher import (
     parse_method,
 )
 from amber_loc.matching.train import TrainConfig, save_checkpoint, train
+from amber_loc.nn import sinkhorn as sinkhorn_mod
 from amber_loc.nn.matching import (
     MatchingConfig,
     MatchingNetwork,
     MatchInput,
+    _attention_groups,
     gate_priors,
     match_targets,
 )
-from amber_loc.nn.sinkhorn import log_optimal_transport, mutual_matches
+from amber_loc.nn.sinkhorn import NEG, log_optimal_transport, mutual_matches
 from amber_loc.trackers.pgo import associate_nearest
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -79,6 +81,27 @@ def test_sinkhorn_empty_sets(m, n):
     lp.sum().backward()
     assert torch.isfinite(alpha.grad)
     assert (mutual_matches(lp, 0.2) == -1).all()
+
+
+@pytest.mark.parametrize("tol", [0.0, 1e-3])
+def test_sinkhorn_numpy_scaling_equals_torch_reference(tol):
+    """The inference iterations (NumPy buffers) equal the plain torch loop."""
+    g = torch.Generator().manual_seed(1)
+    for m, n in [(7, 5), (0, 4), (3, 0), (20, 13)]:
+        s = torch.randn((4, m, n), generator=g) * 4
+        rm = torch.rand((4, m), generator=g) > 0.3
+        cm = torch.rand((4, n), generator=g) > 0.3
+        rm[0], cm[0] = False, False  # an empty problem
+        for iters in (0, 1, 25, 100):
+            z = torch.cat([torch.cat([s, torch.ones(4, m, 1)], 2), torch.ones(4, 1, n + 1)], 1)
+            full_r = torch.cat([rm, torch.ones(4, 1, dtype=torch.bool)], 1)
+            full_c = torch.cat([cm, torch.ones(4, 1, dtype=torch.bool)], 1)
+            z = torch.where(full_r[:, :, None] & full_c[:, None, :], z, torch.tensor(NEG))
+            log_mu, log_nu, _ = sinkhorn_mod._marginals(rm, cm, z.dtype)
+            u, v = sinkhorn_mod._scaling_iterations(z, log_mu, log_nu, iters, tol)
+            ur, vr = sinkhorn_mod._scaling_iterations_torch(z, log_mu, log_nu, iters, tol)
+            assert torch.allclose(u, ur, atol=1e-5, rtol=1e-6)
+            assert torch.allclose(v, vr, atol=1e-5, rtol=1e-6)
 
 
 def test_mutual_matches_threshold():
@@ -138,6 +161,92 @@ def test_degenerate_inputs_no_nan(strategy):
                            torch.zeros(2, w, 0, dtype=torch.bool), torch.zeros(2, w, 0, 3),
                            torch.zeros(2, w, 0, dtype=torch.bool)))
     assert empty["assign"].shape == (2, 0)
+
+
+def test_attention_groups_match_dense_masks():
+    """The per-set-pair biases equal the blocks of the dense (T, T) edge masks."""
+    g = torch.Generator().manual_seed(2)
+    b, w, r, k, heads = 3, 3, 4, 5, 2
+    pm, cm = torch.rand((b, w, r), generator=g) > 0.3, torch.rand((b, w, k), generator=g) > 0.4
+    valid, groups = _attention_groups(pm, cm, heads, torch.float32)
+    ref_valid = torch.cat([pm.reshape(b, -1), cm.reshape(b, -1)], 1)
+    assert torch.equal(valid, ref_valid)
+    t, tp = w * (r + k), w * r
+    is_p = torch.arange(t) < tp
+    frame = torch.cat([torch.arange(w).repeat_interleave(r), torch.arange(w).repeat_interleave(k)])
+    same_set, same_fr = is_p[:, None] == is_p[None], frame[:, None] == frame[None]
+    pair = ref_valid[:, :, None] & ref_valid[:, None, :]
+    dense = {"self": pair & same_set & same_fr, "cross": pair & ~same_set & same_fr,
+             "seq": pair & same_set & ~same_fr}
+    for kind, (pairs, has_key) in groups.items():
+        rows = torch.zeros((b, t, 1))
+        for qs, ks, bias in pairs:
+            sub = dense[kind][:, qs, ks]
+            want = torch.where(sub, 0.0, NEG).repeat_interleave(heads, 0)
+            assert torch.equal(bias, want)
+            rows[:, qs] = sub.any(-1, keepdim=True).float()
+        assert torch.equal(has_key, rows)
+
+
+def test_inference_buffers_equal_autograd_path(toy):
+    """The inference forward (packed nodes + reused buffers) equals the autograd forward."""
+    _, ds = toy
+    net = _net(strategy="compact", window=3)
+    x = ds.batch(np.arange(20, 44), 3)
+    g, _ = gate_priors(x, net.config.gate_deg)
+    with torch.inference_mode():
+        fp, fc = net.encode(g)
+    fp2, fc2 = net.encode(g)  # grad enabled: no buffers
+    assert torch.equal(fp, fp2.detach()) and torch.equal(fc, fc2.detach())
+
+
+def _reference_input(hist, n, w):
+    """The straightforward per-age loop that NetworkMatcher._input replaces."""
+    used = np.nonzero(np.any([it["cand_mask"].any(0) for it in hist], 0))[0]
+    k = int(used.max()) + 1 if used.size else 1
+    r = max(n - 1, 0)
+    pv, pa = np.zeros((n, w, r, 3), np.float32), np.zeros((n, w, r, 2), np.float32)
+    pm = np.zeros((n, w, r), bool)
+    cv, cm = np.zeros((n, w, k, 3), np.float32), np.zeros((n, w, k), bool)
+    for a, item in enumerate(hist):
+        pv[:, a], pa[:, a], pm[:, a] = item["prior_vec"], item["prior_aux"], True
+        cv[:, a], cm[:, a] = item["cand_vec"][:, :k], item["cand_mask"][:, :k]
+    return pv, pa, pm, cv, cm
+
+
+def test_matcher_input_equals_reference_and_empty_gives_minus_one(toy):
+    seqs, _ = toy
+    seq = seqs[0]
+    rng = np.random.default_rng(5)
+    m = NetworkMatcher(_net(window=3))
+    n = seq.num_robots
+    for t in range(4):  # history 1, 2, 3, then a full window that has dropped one frame
+        frame, truth = seq.frame(t), seq.truth(t)
+        poses = np.concatenate([truth.position, truth.yaw[:, None]], 1)
+        poses = poses + rng.normal(0.0, 0.1, poses.shape)
+        b = frame.bearings
+        valid = b.valid & (rng.random(b.valid.shape) > 0.3)  # random holes and tail
+        frame = replace(frame, bearings=BearingMeasurements(b.vectors, valid, b.measured))
+        m._push(frame, poses, None)
+        got = m._input(n)
+        ref = _reference_input(list(m._hist), n, 3)
+        for a, b_ in zip((got.prior_vec, got.prior_aux, got.prior_mask, got.cand_vec,
+                          got.cand_mask), ref, strict=True):
+            assert a.shape == b_.shape and np.array_equal(a.numpy(), b_)
+    # empty: no valid detection anywhere in the window -> all -1 / -2, the network too
+    m.reset()
+    frame, truth = seq.frame(0), seq.truth(0)
+    poses = np.concatenate([truth.position, truth.yaw[:, None]], 1)
+    b = frame.bearings
+    none = replace(frame, bearings=BearingMeasurements(b.vectors, np.zeros_like(b.valid),
+                                                       b.measured))
+    m._push(none, poses, None)
+    x = m._input(n)
+    assert not x.cand_mask.any() and x.cand_vec.shape[2] == 1
+    with torch.inference_mode():
+        assert (m.net(x)["assign"] == -1).all()
+    m.reset()
+    assert (m.associate(none, poses) == -2).all()
 
 
 def test_matcher_degenerate_frames_and_contract(toy):

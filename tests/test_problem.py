@@ -189,3 +189,44 @@ def test_bearing_weights_follow_the_detections():
     assert prob.bearing_weight.size == plain.bearing_weight.size > 0
     np.testing.assert_allclose(np.sort(prob.bearing_weight), np.sort(w[obs, slot]))
     np.testing.assert_allclose(plain.bearing_weight, 1.0)
+
+
+def test_batched_grid_assembly_equals_dense_for_differing_views(monkeypatch):
+    """Every robot's own view: the problems' rows differ, so the solver groups each problem's
+    pair rows by its own keys (_grid_batched); the result equals the dense product's."""
+    import torch
+
+    import amber_loc.pgo.solver as solver_module
+    from amber_loc.pgo import LMOptions, solve_pgo
+    from amber_loc.trackers.pgo import PGOOptions, associate_nearest, batch_factors
+
+    env = swarm_v0.parallel_env("open_field", num_robots=12, num_anchors=0, tags_per_robot=2,
+                                task="formation")
+    env.reset(seed=0)
+    for _ in range(2):
+        env.step({a: np.zeros(env.action_space(a).shape) for a in env.agents})
+    u = env.unwrapped
+    frame, g = u.measurements(), u.ground_truth()
+    truth = np.column_stack([g.position, g.yaw])
+    rng = np.random.default_rng(0)
+    value = frame.ranges.value.copy()
+    problems = []
+    for ref in range(12):
+        prior = truth + rng.normal(0.0, 0.2, truth.shape)
+        val = np.where(rng.random(value.shape) < 0.15, np.nan, value)  # per-view dropouts
+        problems.append(build_problem(frame, ref, prior=prior, ref_pose=prior[ref] * 0,
+                                      range_value=val,
+                                      association=associate_nearest(frame, truth, 0.99)))
+    batch = batch_problems(problems)
+    x0, factors, fixed = batch_factors(batch, PGOOptions())
+    system = solver_module._System(x0, fixed, factors, reuse_buffer=True)
+    assert any(grp.grid is not None for grp in system.groups)
+    out = {}
+    for name, limit in (("grid", 10), ("dense", 10 ** 9)):
+        monkeypatch.setattr(solver_module, "_GRID_MIN_POSES", limit)
+        out[name] = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=5))
+    a, b = out["grid"], out["dense"]
+    assert torch.allclose(a.cost_history, b.cost_history, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(a.x, b.x, rtol=0, atol=1e-9)
+    assert torch.allclose(a.covariance, b.covariance, rtol=1e-8, atol=1e-12)
+    assert torch.equal(a.iterations, b.iterations)

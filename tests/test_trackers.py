@@ -12,6 +12,8 @@ from amber_loc.trackers import (
     EKFOptions,
     EKFTracker,
     OracleTracker,
+    PGOOptions,
+    PGOTracker,
     Tracker,
     multilaterate,
 )
@@ -98,3 +100,97 @@ def test_no_nan_ever_leaves_the_ekf(field_seq, seed, start):
     for t in range(start, start + 8):
         est = ekf.update(perturb_frame(field_seq.frame(t), rng))
         assert np.isfinite(est.poses).all() and np.isfinite(est.cov).all()
+
+
+@pytest.fixture(scope="module")
+def anchored_seq():
+    """The anchored lab, 4 robots with one tag each and 4 wall anchors: 4 anchor ranges per
+    robot leave a 3-D multilateration no redundancy to reject an outlier with."""
+    return record("anchored_lab", steps=60, num_robots=4,
+                  uwb={"outlier_prob": 0.0, "dropout": 0.0})
+
+
+@pytest.mark.parametrize("kind", ["ekf", "pgo"])
+def test_a_wrong_confident_fix_is_recovered_not_locked_in(anchored_seq, kind):
+    """A robot placed 20 m off with a tight covariance (a wrong fix): its correct ranges are
+    then all gated out. The tracker must notice and locate it afresh (EKF after
+    ``reinit_after`` s of rejected ranges, PGO after ``lost_frames`` mostly-rejected frames)
+    instead of trusting the wrong fix for good."""
+    def run(**opt):
+        if kind == "ekf":
+            t = EKFTracker(EKFOptions(bias=0.15, **opt))
+            t.update(anchored_seq.frame(0))
+            t.s[3, :2] += 20.0
+            t.P[3] = np.diag([1e-3, 1e-3, 1e-3, 0.1])
+        else:
+            t = PGOTracker(PGOOptions(bias=0.15, **opt))
+            t.update(anchored_seq.frame(0))
+            t.poses[0][3, :2] += 20.0
+            t.cov[0][3] = np.diag([1e-3, 1e-3, 1e-3, 0.1])
+        for k in range(1, 30):
+            est = t.update(anchored_seq.frame(k))
+        return np.linalg.norm(est.poses[0, :, :2] - anchored_seq.truth(29).position[:, :2],
+                              axis=1).max()
+    assert run() < 1.0
+    never = {"reinit_after": 1e6} if kind == "ekf" else {"lost_frames": 10 ** 6}
+    assert run(**never) > 5.0  # without the recovery the wrong fix stays
+
+
+def test_multilateration_without_redundancy_rejects_a_fit_that_misses_a_range():
+    """Four anchors for a 3-D point leave no range to vote with: one outlier moves the linear
+    fit far away, and the fit is rejected (None) rather than returned."""
+    from amber_loc.trackers.ekf import robust_multilaterate
+    anchors = np.array([[0.0, -4.5, 0.5], [4.5, 0.0, 2.0], [0.0, 4.5, 0.5], [-4.5, 0.0, 2.0]])
+    p = np.array([-1.0, 1.8, 0.1])
+    r = np.linalg.norm(anchors - p, axis=1)
+    rng = np.random.default_rng(0)
+    np.testing.assert_allclose(robust_multilaterate(anchors, r, None, 0.5, rng), p, atol=1e-6)
+    r[3] = 23.0
+    assert robust_multilaterate(anchors, r, None, 0.5, rng) is None
+
+
+def _odometry_frame(velocity, valid=True):
+    """A stand-in frame with only the odometry a heading check reads."""
+    from types import SimpleNamespace
+    v = np.atleast_2d(np.asarray(velocity, float))
+    odo = SimpleNamespace(velocity=np.column_stack([v, np.zeros(len(v))]),
+                          valid=np.full(len(v), valid))
+    return SimpleNamespace(odometry=odo)
+
+
+@pytest.mark.parametrize("true_err_deg", [-150.0, -60.0, 70.0, 179.0])
+def test_motion_heading_check_returns_the_heading_error(true_err_deg):
+    """A robot driving straight along +x at 0.5 m/s whose estimated heading is off by
+    ``true_err_deg``: once it has travelled ``min_travel`` the check returns minus that error;
+    an error under ``max_error`` is left alone."""
+    from amber_loc.trackers.heading import MotionHeadingCheck
+    for err, expect in ((np.radians(true_err_deg), True), (np.radians(20.0), False)):
+        check = MotionHeadingCheck(min_travel=0.5)
+        pose = np.array([[0.0, 0.0, 0.0, err]])
+        turns = []
+        for _ in range(20):
+            turns.append(check.update(pose.copy(), _odometry_frame([[0.5, 0.0]]), 0.1))
+            pose[0, 0] += 0.05  # the estimate follows the ranges: truly along +x
+        found = np.concatenate(turns)
+        found = found[np.isfinite(found)]
+        assert (found.size > 0) == expect
+        if expect:
+            np.testing.assert_allclose(np.angle(np.exp(1j * (found[0] + err))), 0.0, atol=0.05)
+
+
+def test_heading_check_fixes_a_wrong_heading_in_the_pgo_tracker(anchored_seq):
+    """The PGO tracker started with every heading turned by 120 degrees and a tight heading
+    variance: the motion check turns them back once they have travelled ``min_travel``, much
+    sooner than process noise alone lets the ranges do it (single tag: no range sees it)."""
+    def mean_error_deg(check):
+        t = PGOTracker(PGOOptions(bias=0.15, heading_check=check, association="none"))
+        t.update(anchored_seq.frame(0))
+        t.poses[0][:, 3] += np.radians(120.0)
+        t.cov[0][:, 3, 3] = 1e-4
+        errs = []
+        for k in range(1, len(anchored_seq)):
+            est = t.update(anchored_seq.frame(k))
+            errs.append(np.angle(np.exp(1j * (est.poses[0, :, 3] - anchored_seq.truth(k).yaw))))
+        return np.degrees(np.abs(np.array(errs)[-5:]).mean(0).max())  # worst robot, at the end
+    with_check, without = mean_error_deg(True), mean_error_deg(False)
+    assert with_check < 20.0 and with_check < 0.6 * without, (with_check, without)

@@ -148,6 +148,16 @@ def test_tracker_registry_errors():
         LocalizationWrapper(swarm_v0.parallel_env("cluttered_lab", num_robots=2), object())
 
 
+def test_anyamber_options_by_name():
+    """``anyamber`` takes AnyAmberOptions and PGOOptions fields by name (as evaluate's
+    ``anyamber:range_mode=raw``); an unknown one is named in the error with what is allowed."""
+    tracker = get_tracker("anyamber", range_mode="raw", association="none", seed=3)
+    assert tracker.aopt.range_mode == "raw" and tracker.opt.association == "none"
+    assert tracker.seed == 3
+    with pytest.raises(ValueError, match="unknown options \\['bogus'\\].*range_mode"):
+        get_tracker("anyamber", bogus=1)
+
+
 class BiasedTracker:
     """Truth plus a constant offset that ``finetune_step`` learns away from the buffer."""
 

@@ -109,13 +109,15 @@ def run_tight_prior(robots: Seq[int] = (8, 16), frames: int = 150, checkpoint: s
 def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12, 16),
                        frames: int = 150, checkpoint: str | None = None,
                        sinkhorn_iters: Seq[int] = (1, 3, 10, 30, 100),
-                       sweep_robots: Seq[int] = (8, 16), quick: bool = False) -> dict:
+                       sweep_robots: Seq[int] = (8, 16), quick: bool = False,
+                       extras: bool = True) -> dict:
     """The benchmark; returns ``{"results": [...], "sinkhorn": [...], "settings": {...}}``.
 
     ``results`` rows: method, dataset, robots, precision, recall, f1, ms_per_frame (and the
     number of true detections); ``sinkhorn`` rows: F1 of ``tgnn-compact-win3`` versus
     Sinkhorn iterations on the simulated scenes with ``sweep_robots`` robots. ``quick``: 40
-    frames, one seed, 60 s of MRCLAM, 8 and 16 robots, iterations (3, 10, 100).
+    frames, one seed, 60 s of MRCLAM, 8 and 16 robots, iterations (3, 10, 100). ``extras=False``
+    skips the Sinkhorn sweep and the tight-prior rows (a timing run of a few methods).
     """
     torch.set_num_threads(1)
     seeds = BENCH_SEEDS
@@ -135,7 +137,7 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
             res = evaluate_matcher(make_matcher(method, net=net), seqs)
             results.append({"method": method, "dataset": dataset, "robots": n, **res})
     sweep = []
-    if net is not None:
+    if net is not None and extras:
         for (dataset, n), seqs in data.items():
             if not dataset.startswith("sim") or n not in sweep_robots:
                 continue
@@ -145,7 +147,7 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
                 res = evaluate_matcher(m, seqs)
                 sweep.append({"method": "tgnn-compact-win3", "dataset": dataset, "robots": n,
                               "sinkhorn_iters": int(it), **res})
-    if not quick and net is not None:
+    if not quick and net is not None and extras:
         results += run_tight_prior(frames=frames, checkpoint=str(ckpt), seeds=seeds)
     settings = {"frames": frames, "tight_noise": asdict(TIGHT_NOISE), "seeds": list(seeds),
                 "noise": asdict(BENCH_NOISE),

@@ -138,18 +138,28 @@ class NetworkMatcher(Matcher):
         return slot
 
     def _input(self, n: int) -> MatchInput:
-        """(N observers, W, ...) tensors of the history, cropped to the last used slot."""
+        """(N observers, W, ...) tensors of the history, cropped to the last used slot.
+
+        Ages beyond the history are padding (masks False); built by stacking the history
+        (no per-observer or per-frame loop), see ``tests/test_matching.py`` for the reference.
+        """
         w = self.net.config.window
         h = list(self._hist)
-        used = np.nonzero(np.any([it["cand_mask"].any(0) for it in h], 0))[0]
-        k = int(used.max()) + 1 if used.size else 1
+        a = len(h)
         r = max(n - 1, 0)
+        cm_all = np.stack([it["cand_mask"] for it in h], 1) if a else np.zeros((n, 0, 0), bool)
+        used = np.nonzero(cm_all.any((0, 1)))[0]
+        k = int(used[-1]) + 1 if used.size else 1
         pv, pa = np.zeros((n, w, r, 3), np.float32), np.zeros((n, w, r, 2), np.float32)
         pm = np.zeros((n, w, r), bool)
         cv, cm = np.zeros((n, w, k, 3), np.float32), np.zeros((n, w, k), bool)
-        for a, item in enumerate(h):
-            pv[:, a], pa[:, a], pm[:, a] = item["prior_vec"], item["prior_aux"], True
-            cv[:, a], cm[:, a] = item["cand_vec"][:, :k], item["cand_mask"][:, :k]
+        if a:
+            pv[:, :a] = np.stack([it["prior_vec"] for it in h], 1)
+            pa[:, :a] = np.stack([it["prior_aux"] for it in h], 1)
+            pm[:, :a] = True
+            kk = min(k, cm_all.shape[2])
+            cv[:, :a, :kk] = np.stack([it["cand_vec"][:, :kk] for it in h], 1)
+            cm[:, :a, :kk] = cm_all[:, :, :kk]
         t = torch.from_numpy
         return MatchInput(t(pv), t(pa), t(pm), t(cv), t(cm))
 
@@ -161,7 +171,7 @@ class NetworkMatcher(Matcher):
         self.last_scores = np.zeros((n, k))
         if n < 2 or k == 0 or not b.valid.any():
             return out
-        with torch.no_grad():
+        with torch.inference_mode():
             res = self.net(self._input(n))
         kk = res["assign"].shape[1]
         assign = np.full((n, k), -1, np.int64)

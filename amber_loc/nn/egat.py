@@ -78,30 +78,33 @@ Variances are ``var_min + (var_max - var_min) * sigmoid(z)`` (the authors' sigmo
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+import warnings
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from amber_loc.problem import EDGE_TYPES, NODE_TYPES, Problem
+from amber_loc.problem import EDGE_TYPES, NODE_TYPES
 
-__all__ = ["segment_softmax", "EdgeGATConv", "HeteroEGATLayer", "HeteroEGAT", "EGATConfig",
-           "graph_from_problem", "batch_graphs", "relation_key", "NODE_DIMS", "EDGE_DIMS",
-           "PRIOR_KEYS", "gauss_newton_hint"]
+__all__ = ["segment_softmax", "EdgePlan", "EdgeGATConv", "HeteroEGATLayer", "HeteroEGAT",
+           "EGATConfig", "graph_from_problem", "graphs_from_problems", "batch_graphs",
+           "relation_key", "NODE_DIMS", "EDGE_DIMS", "PRIOR_KEYS", "gauss_newton_hint"]
 
-EdgeType = tuple[str, str, str]
-EdgeDict = dict[EdgeType, tuple[Tensor, Tensor]]
-
-NODE_DIMS: dict[str, int] = {"Ref": 5, "Fixed": 3, "Base": 18, "Moving": 3}
-EDGE_DIMS: dict[str, int] = {"ext": 6, "range": 13, "bearing": 10}
-GN_BEARING_SIGMA = 0.02
-"""Bearing standard deviation (rad) assumed by the Gauss-Newton hint feature."""
-GN_HUBER = 0.2
-"""Huber threshold (m) on range residuals in the Gauss-Newton hint feature."""
-PRIOR_KEYS = {"Base": "Base_prior", "Moving": "Moving_prior"}
-"""x_dict keys of the priors the corrections apply to (Base (B, 4), Moving (M, 3))."""
+from .egat_graph import (  # noqa: F401  (the graph format, re-exported here)
+    EDGE_DIMS,
+    GN_BEARING_SIGMA,
+    GN_HUBER,
+    NODE_DIMS,
+    PRIOR_KEYS,
+    EdgeDict,
+    EdgeType,
+    batch_graphs,
+    gauss_newton_hint,
+    graph_from_problem,
+    graphs_from_problems,
+)
 
 
 def relation_key(edge_type: EdgeType) -> str:
@@ -133,6 +136,64 @@ def segment_softmax(scores: Tensor, index: Tensor, num_segments: int) -> Tensor:
     ex = (scores - seg_max.detach().gather(0, idx)).exp()
     den = scores.new_zeros(shape).index_add_(0, index, ex)
     return ex / den.gather(0, idx)
+
+
+def _csr(crow: Tensor, col: Tensor, values: Tensor, size: tuple[int, int]) -> Tensor:
+    """A sparse CSR matrix (torch's one-time "beta" notice silenced)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return torch.sparse_csr_tensor(crow, col, values, size, check_invariants=False)
+
+
+@dataclass(frozen=True)
+class EdgePlan:
+    """The edges of one relation grouped by (destination, head) as compressed sparse rows, for
+    the inference path of :class:`EdgeGATConv` (built once per forward, shared by the layers).
+
+    Row ``i * H + h`` of the attention matrix holds the edges into ``i`` (by edge index) for
+    head ``h``; ``value_index`` picks their weights from the flattened (E, H) attention,
+    ``col_src`` is ``src * H + h`` (columns of the per-head source features (N_src * H, C)) and
+    ``col_edge`` the edge (columns of the edge features (E, d)), ``col_node`` the source node
+    (columns of the source embeddings (N_src, F)). ``has_edge`` (N_dst,) float is
+    1 where a destination has an incoming edge.
+    """
+
+    crow: Tensor
+    col_src: Tensor
+    col_edge: Tensor
+    col_node: Tensor
+    value_index: Tensor
+    has_edge: Tensor
+    num_src: int
+    num_dst: int
+
+    @staticmethod
+    def build(edge_index: Tensor, num_src: int, num_dst: int, heads: int,
+              dtype: torch.dtype = torch.float32) -> EdgePlan:
+        """The plan of ``edge_index`` (2, E) (host NumPy: a few small integer ops)."""
+        dev = edge_index.device
+        src, dst = edge_index[0].cpu().numpy(), edge_index[1].cpu().numpy()
+        e, h = int(src.size), heads
+        perm = np.argsort(dst, kind="stable")  # edges by destination, in edge order
+        counts = np.bincount(dst, minlength=num_dst)
+        starts = np.cumsum(counts) - counts
+        ds = dst[perm]
+        rank = np.arange(e) - starts[ds]  # position among the edges into the same node
+        row0 = h * starts[:, None] + np.arange(h) * counts[:, None]  # (N_dst, H) row starts
+        pos = row0[ds] + rank[:, None]  # (E, H) slot of sorted edge r, head h
+        e_sorted = np.empty(e * h, np.int64)
+        h_of = np.empty(e * h, np.int64)
+        e_sorted[pos] = perm[:, None]
+        h_of[pos] = np.arange(h)
+        crow = np.append(row0.reshape(-1), e * h)
+
+        def t(a: np.ndarray) -> Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a, np.int64)).to(dev)
+
+        return EdgePlan(t(crow), t(src[e_sorted] * h + h_of), t(e_sorted), t(src[e_sorted]),
+                        t(e_sorted * h + h_of),
+                        torch.from_numpy(counts > 0).to(device=dev, dtype=dtype),
+                        num_src, num_dst)
 
 
 class EdgeGATConv(nn.Module):
@@ -197,14 +258,26 @@ class EdgeGATConv(nn.Module):
             nn.init.zeros_(self.bias)
 
     def forward(self, x_src: Tensor, x_dst: Tensor | None, edge_index: Tensor, edge_attr: Tensor,
-                return_attention: bool = False) -> Tensor | tuple[Tensor, Tensor]:
-        """See the class docstring; ``x_dst=None`` uses ``x_src`` (homogeneous relation)."""
+                return_attention: bool = False, plan: EdgePlan | None = None
+                ) -> Tensor | tuple[Tensor, Tensor]:
+        """See the class docstring; ``x_dst=None`` uses ``x_src`` (homogeneous relation).
+
+        ``plan`` (:class:`EdgePlan` of ``edge_index``) selects the inference path, used without
+        autograd and without active dropout: the attention-weighted sums are sparse matrix
+        products, and the edge term is summed before its projection
+        (sum_j alpha_ji Theta_edge e_ji = Theta_edge sum_j alpha_ji e_ji), so nothing of size
+        (E, heads * out_channels) is formed. Equal to the plain path up to float rounding
+        (about 1e-6 relative in float32).
+        """
         x_dst = x_src if x_dst is None else x_dst
         if edge_index.dim() != 2 or edge_index.shape[0] != 2:
             raise ValueError(f"edge_index has shape {tuple(edge_index.shape)}; expected (2, E)")
         if edge_attr.shape != (edge_index.shape[1], self.edge_dim):
             raise ValueError(f"edge_attr has shape {tuple(edge_attr.shape)}; expected "
                              f"({edge_index.shape[1]}, {self.edge_dim})")
+        if plan is not None and not return_attention and not torch.is_grad_enabled() and \
+                not (self.training and self.dropout > 0) and edge_index.shape[1] > 0:
+            return self._forward_planned(x_src, x_dst, edge_index, edge_attr, plan)
         h, c, n_dst = self.heads, self.out_channels, x_dst.shape[0]
         src, dst = edge_index[0], edge_index[1]
         xs = self.lin_self(x_dst).view(-1, h, c)
@@ -227,6 +300,44 @@ class EdgeGATConv(nn.Module):
         if self.bias is not None:
             res = res + self.bias * mask.view(-1, 1)
         return (res, alpha) if return_attention else res
+
+    def _forward_planned(self, x_src: Tensor, x_dst: Tensor, edge_index: Tensor,
+                         edge_attr: Tensor, plan: EdgePlan) -> Tensor:
+        h, c, d, n_dst = self.heads, self.out_channels, self.edge_dim, x_dst.shape[0]
+        e = edge_index.shape[1]
+        src, dst = edge_index[0], edge_index[1]
+        n_src, f_src = x_src.shape
+        xs = self.lin_self(x_dst).view(-1, h, c)
+        w_edge = self.lin_edge.weight.view(h, c, d)
+        a_self = (xs * self.att_self).sum(-1)            # (N_dst, H)
+        few_dst = n_dst < n_src  # then sum the source embeddings first, project after
+        if few_dst:
+            w_neigh = self.lin_neigh.weight.view(h, c, f_src)
+            a_neigh = x_src @ (w_neigh * self.att_neigh.view(h, c, 1)).sum(1).t()  # (N_src, H)
+        else:
+            xn = self.lin_neigh(x_src).view(-1, h, c)
+            a_neigh = (xn * self.att_neigh).sum(-1)      # (N_src, H)
+        a_edge = edge_attr @ (w_edge * self.att_edge.view(h, c, 1)).sum(1).t()  # (E, H)
+        logits = a_self.index_select(0, dst) + a_neigh.index_select(0, src) + a_edge
+        logits = nn.functional.leaky_relu(logits, self.negative_slope)
+        alpha = segment_softmax(logits, dst, n_dst)
+        vals = alpha.reshape(-1).index_select(0, plan.value_index)
+        if few_dst:
+            att_x = _csr(plan.crow, plan.col_node, vals, (n_dst * h, n_src))
+            agg_x = (att_x @ x_src).view(n_dst, h, f_src)  # alpha-weighted source embeddings
+            out = torch.bmm(agg_x.transpose(0, 1), w_neigh.transpose(1, 2)).transpose(0, 1)
+        else:
+            att_src = _csr(plan.crow, plan.col_src, vals, (n_dst * h, n_src * h))
+            out = (att_src @ xn.reshape(-1, c)).view(n_dst, h, c)
+        att_edge = _csr(plan.crow, plan.col_edge, vals, (n_dst * h, e))
+        agg = (att_edge @ edge_attr).view(n_dst, h, d)  # alpha-weighted edge features
+        out = out + torch.bmm(agg.transpose(0, 1), w_edge.transpose(1, 2)).transpose(0, 1)
+        mask = plan.has_edge.to(xs.dtype).view(-1, 1, 1)
+        out = out + xs * mask
+        res = out.reshape(n_dst, h * c) if self.concat else out.mean(1)
+        if self.bias is not None:
+            res = res + self.bias * mask.view(-1, 1)
+        return res
 
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}({self.in_channels}, {self.out_channels}, "
@@ -280,20 +391,28 @@ class HeteroEGATLayer(nn.Module):
                     m.reset_parameters()
 
     def forward(self, x_dict: Mapping[str, Tensor],
-                edge_dict: Mapping[EdgeType, tuple[Tensor, Tensor]]) -> dict[str, Tensor]:
+                edge_dict: Mapping[EdgeType, tuple[Tensor, Tensor]],
+                plans: Mapping[EdgeType, EdgePlan] | None = None,
+                dst_types: Collection[str] | None = None) -> dict[str, Tensor]:
+        """``plans``: :class:`EdgePlan` per relation (the convolutions' inference path);
+        ``dst_types``: update only these node types (the others pass through unchanged; default
+        all)."""
         sums: dict[str, Tensor] = {}
         counts: dict[str, Tensor] = {}
         for et, (edge_index, edge_attr) in edge_dict.items():
             key = relation_key(et)
             if key not in self.convs:
                 raise ValueError(f"unknown relation {et}; known: {self.edge_types}")
-            if edge_index.shape[1] == 0:
+            if edge_index.shape[1] == 0 or (dst_types is not None and et[2] not in dst_types):
                 continue
             s, _, d = et
-            out = self.convs[key](x_dict[s], x_dict[d], edge_index, edge_attr)
-            n_dst = x_dict[d].shape[0]
-            present = torch.zeros(n_dst, dtype=out.dtype, device=out.device)
-            present[edge_index[1]] = 1.0
+            plan = None if plans is None else plans.get(et)
+            out = self.convs[key](x_dict[s], x_dict[d], edge_index, edge_attr, plan=plan)
+            if plan is not None:
+                present = plan.has_edge.to(out.dtype)
+            else:
+                present = torch.zeros(x_dict[d].shape[0], dtype=out.dtype, device=out.device)
+                present[edge_index[1]] = 1.0
             sums[d] = sums[d] + out if d in sums else out
             counts[d] = counts[d] + present if d in counts else present
         new = dict(x_dict)
@@ -415,7 +534,12 @@ class HeteroEGAT(nn.Module):
         return lo + (hi - lo) * torch.sigmoid(z)
 
     def forward(self, x_dict: Mapping[str, Tensor],
-                edge_dict: Mapping[EdgeType, tuple[Tensor, Tensor]]) -> dict[str, Tensor]:
+                edge_dict: Mapping[EdgeType, tuple[Tensor, Tensor]],
+                base_only: bool = False) -> dict[str, Tensor]:
+        """See the class docstring. ``base_only``: only the Base outputs (``base_delta``,
+        ``base_pose``, ``base_var``; the same values), skipping what only the Moving outputs
+        need (the Moving heads and, in the last layers, the relations whose results no Base
+        embedding reads)."""
         for t in NODE_TYPES:
             if t not in x_dict:
                 raise ValueError(f"x_dict lacks node type {t!r}")
@@ -428,8 +552,14 @@ class HeteroEGAT(nn.Module):
             if x_dict[key].shape != (x_dict[key.split("_")[0]].shape[0], width):
                 raise ValueError(f"x_dict[{key!r}] has shape {tuple(x_dict[key].shape)}")
         h = {t: self.proj[t](x_dict[t]) for t in NODE_TYPES}
-        for layer in self.layers:
-            h = layer(h, edge_dict)
+        plans = None
+        if not torch.is_grad_enabled() and not (self.training and self.config.dropout > 0):
+            plans = {et: EdgePlan.build(ei, x_dict[et[0]].shape[0], x_dict[et[2]].shape[0],
+                                        self.config.heads, h["Base"].dtype)
+                     for et, (ei, _) in edge_dict.items() if ei.shape[1] > 0}
+        needed = self._needed_types(edge_dict, base_only)
+        for layer, dst_types in zip(self.layers, needed):
+            h = layer(h, edge_dict, plans, dst_types)
         cfg = self.config
         base, moving = x_dict["Base_prior"], x_dict["Moving_prior"]
         observable = x_dict["Base"][:, 6:10]
@@ -439,224 +569,33 @@ class HeteroEGAT(nn.Module):
                            -1) * observable
         yaw = base[:, 3] + d_base[:, 3]
         yaw = torch.atan2(torch.sin(yaw), torch.cos(yaw))
+        out = {"base_delta": d_base,
+               "base_pose": torch.cat([base[:, :3] + d_base[:, :3], yaw.unsqueeze(-1)], -1),
+               "base_var": self._variance(self.base_var(h["Base"]))}
+        if base_only:
+            return out
         d_mov = cp * torch.tanh(self.moving_delta(h["Moving"]) / cp)
-        return {"base_delta": d_base,
-                "base_pose": torch.cat([base[:, :3] + d_base[:, :3], yaw.unsqueeze(-1)], -1),
-                "base_var": self._variance(self.base_var(h["Base"])),
-                "moving_delta": d_mov, "moving_position": moving + d_mov,
-                "moving_var": self._variance(self.moving_var(h["Moving"]))}
+        out.update({"moving_delta": d_mov, "moving_position": moving + d_mov,
+                    "moving_var": self._variance(self.moving_var(h["Moving"]))})
+        return out
+
+    def _needed_types(self, edge_dict: Mapping[EdgeType, tuple[Tensor, Tensor]],
+                      base_only: bool) -> list[set[str] | None]:
+        """Per layer, the node types whose update a later read needs (None: all): backwards
+        from the Base outputs, a layer must update the destinations the next layer reads as
+        its relations' sources or destinations."""
+        n = len(self.layers)
+        if not base_only:
+            return [None] * n
+        out: list[set[str] | None] = [None] * n
+        need = {"Base"}
+        for k in range(n - 1, -1, -1):
+            out[k] = set(need)
+            rels = [et for et, (ei, _) in edge_dict.items() if et[2] in need and ei.shape[1]]
+            need = need | {et[0] for et in rels}
+        return out
 
     def __repr__(self) -> str:
         c = self.config
         return (f"{self.__class__.__name__}(hidden={c.hidden}, heads={c.heads}, "
                 f"layers={c.layers})")
-
-
-def _unit(vec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    d = np.linalg.norm(vec, axis=-1)
-    return vec / np.maximum(d, 1e-6)[..., None], d
-
-
-def _node_features(problem: Problem) -> dict[str, np.ndarray]:
-    """Features and priors of every node type (module docstring), float64."""
-    prior = np.asarray(problem.prior, float).reshape(-1, 4)
-    b = prior.shape[0]
-    c, s = np.cos(prior[:, 3]), np.sin(prior[:, 3])
-    offs = np.asarray(problem.tag_offsets, float).reshape(-1, 3)
-    rot = np.stack([c[:, None] * offs[None, :, 0] - s[:, None] * offs[None, :, 1],
-                    s[:, None] * offs[None, :, 0] + c[:, None] * offs[None, :, 1],
-                    np.broadcast_to(offs[None, :, 2], (b, offs.shape[0]))], -1).reshape(-1, 3)
-    cov = np.asarray(problem.prior_cov, float).reshape(-1, 4, 4)
-    std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 1e-8, 1e8))
-    obs = np.asarray(problem.observable, float).reshape(-1, 4)
-    n_fixed = np.asarray(problem.fixed_points).reshape(-1, 3).shape[0]
-    fixed = np.zeros((n_fixed, 3))
-    fixed[:, 0], fixed[:, 1] = 1.0, float(problem.ref < 0)
-    step, gn_std = gauss_newton_hint(problem)
-    return {"Ref": np.array([[0.0, 0.0, 0.0, 1.0, 0.0]]), "Fixed": fixed,
-            "Base": np.column_stack([c, s, np.log10(std), obs, step,
-                                     np.log10(gn_std)]).reshape(-1, 18),
-            "Moving": rot, "Base_prior": prior,
-            "Moving_prior": (prior[:, None, :3] + rot.reshape(b, -1, 3)).reshape(-1, 3)}
-
-
-def _rotated(yaw: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.column_stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1],
-                            pts[:, 2]])
-
-
-def _add_range_terms(problem: Problem, prior: np.ndarray, h: np.ndarray, g: np.ndarray) -> None:
-    """Accumulate the block-diagonal Gauss-Newton terms of every range (Huber weighted)."""
-    i = np.asarray(problem.range_i, np.int64).reshape(-1)
-    if i.size == 0:
-        return
-    j = np.asarray(problem.range_j, np.int64).reshape(-1)
-    a = np.asarray(problem.range_a, float).reshape(-1, 3)
-    b = np.asarray(problem.range_b, float).reshape(-1, 3)
-    ra = _rotated(prior[i, 3], a)
-    to_fixed = j < 0
-    jj = np.where(to_fixed, 0, j)
-    rb = _rotated(prior[jj, 3], b)
-    p_b = np.where(to_fixed[:, None], b, prior[jj, :3] + rb)
-    u, d = _unit(prior[i, :3] + ra - p_b)
-    res = np.asarray(problem.range_value, float).reshape(-1) - d
-    sig = np.maximum(np.asarray(problem.range_sigma, float).reshape(-1), 1e-3)
-    w = np.minimum(1.0, GN_HUBER / np.maximum(np.abs(res), 1e-9)) / sig ** 2
-    jac_i = np.column_stack([u, u[:, 0] * -ra[:, 1] + u[:, 1] * ra[:, 0]])
-    jac_j = -np.column_stack([u, u[:, 0] * -rb[:, 1] + u[:, 1] * rb[:, 0]])
-    for idx, jac, sel in ((i, jac_i, np.ones_like(to_fixed)), (jj, jac_j, ~to_fixed)):
-        np.add.at(h, idx[sel], (w[sel, None, None] * jac[sel, :, None] * jac[sel, None, :]))
-        np.add.at(g, idx[sel], (w[sel] * res[sel])[:, None] * jac[sel])
-
-
-def _add_bearing_terms(problem: Problem, prior: np.ndarray, h: np.ndarray,
-                       g: np.ndarray) -> None:
-    """Each bearing as a position measurement of its target (observer at its prior)."""
-    obs = np.asarray(problem.bearing_obs, np.int64).reshape(-1)
-    tgt = np.asarray(problem.bearing_tgt, np.int64).reshape(-1)
-    sel = tgt >= 0
-    if not sel.any():
-        return
-    obs, tgt = obs[sel], tgt[sel]
-    vec = np.asarray(problem.bearing_vec, float).reshape(-1, 3)[sel]
-    o_pose = np.where((obs >= 0)[:, None], prior[np.maximum(obs, 0)], 0.0)
-    w = _rotated(o_pose[:, 3], vec)
-    u, d = _unit(prior[tgt, :3] - o_pose[:, :3])
-    proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
-    info = proj / (np.maximum(d, 0.3) * GN_BEARING_SIGMA)[:, None, None] ** 2
-    lateral = d[:, None] * (w - u)
-    np.add.at(h, (tgt, slice(0, 3), slice(0, 3)), info)  # type: ignore[arg-type]
-    np.add.at(g, (tgt, slice(0, 3)),  # type: ignore[arg-type]
-              np.einsum("eij,ej->ei", info, lateral))
-
-
-def gauss_newton_hint(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
-    """Block-diagonal (per robot, others at their priors) Gauss-Newton step from the prior.
-
-    Returns the step (B, 4) (x, y, z clipped to +-5 m, yaw to +-1 rad; zero on unobservable
-    DoF) and its standard deviations (B, 4) ``sqrt(diag((H + P^-1)^-1))``.
-    """
-    prior = np.asarray(problem.prior, float).reshape(-1, 4)
-    b = prior.shape[0]
-    h, g = np.zeros((b, 4, 4)), np.zeros((b, 4))
-    _add_range_terms(problem, prior, h, g)
-    _add_bearing_terms(problem, prior, h, g)
-    cov = np.asarray(problem.prior_cov, float).reshape(-1, 4, 4) + 1e-9 * np.eye(4)
-    obs = np.asarray(problem.observable, bool).reshape(-1, 4)
-    info = h + np.linalg.inv(cov) + np.where(obs, 0.0, 1e6)[:, :, None] * np.eye(4)[None]
-    step = np.linalg.solve(info, g[..., None])[..., 0] * obs
-    std = np.sqrt(np.clip(np.diagonal(np.linalg.inv(info), axis1=1, axis2=2), 1e-10, 1e8))
-    step = np.clip(step, [-5.0, -5.0, -5.0, -1.0], [5.0, 5.0, 5.0, 1.0])
-    return step, std
-
-
-def _range_sigmas(problem: Problem) -> dict[str, np.ndarray]:
-    """Range sigma per edge in the order of :meth:`Problem.edges` (per destination type)."""
-    sig = np.asarray(problem.range_sigma, float).reshape(-1)
-    fixed = np.asarray(problem.range_j).reshape(-1) < 0
-    return {"Fixed": sig[fixed],
-            "Moving": np.concatenate([sig[~fixed], sig[~fixed]])}
-
-
-def _range_features(value: np.ndarray, p_src: np.ndarray, p_dst: np.ndarray,
-                    sigma: np.ndarray) -> np.ndarray:
-    """(E, 13): clipped residual, tanh(residual / 0.3), unit vector src -> dst (3), the two
-    residuals times the unit vector (6: the direction the destination should move), log
-    distance, log10 sigma."""
-    u, d = _unit(p_dst - p_src)
-    res = value.reshape(-1) - d
-    rc, rt = np.clip(res, -5.0, 5.0), np.tanh(res / 0.3)
-    return np.column_stack([rc, rt, u, rc[:, None] * u, rt[:, None] * u, np.log1p(d) / 3.0,
-                            np.log10(np.maximum(sigma, 1e-4))])
-
-
-def _bearing_features(vec: np.ndarray, obs_pose: np.ndarray, tgt_pos: np.ndarray
-                      ) -> np.ndarray:
-    """(G, 10): measured bearing in the reference frame, predicted unit vector, lateral
-    residual (m, clipped) and log distance."""
-    c, s = np.cos(obs_pose[:, 3]), np.sin(obs_pose[:, 3])
-    v = np.asarray(vec, float).reshape(-1, 3)
-    w = np.column_stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]])
-    u, d = _unit(tgt_pos - obs_pose[:, :3])
-    lateral = np.clip(d[:, None] * (w - u), -5.0, 5.0)
-    return np.column_stack([w, u, lateral, np.log1p(d) / 3.0])
-
-
-def _edge_features(problem: Problem, nodes: dict[str, np.ndarray], et: EdgeType,
-                   src: np.ndarray, dst: np.ndarray, feat: np.ndarray,
-                   sig: dict[str, np.ndarray]) -> np.ndarray:
-    mov, base = nodes["Moving_prior"], nodes["Base_prior"]
-    fixed = np.asarray(problem.fixed_points, float).reshape(-1, 3)
-    rel = et[1]
-    if rel == "ext":
-        rt = nodes["Moving"][src]
-        return np.column_stack([rt, -rt[:, 1], rt[:, 0], np.zeros(len(src))])
-    if rel == "range":
-        pos = {"Moving": mov, "Fixed": fixed}
-        key = "Moving" if et == ("Moving", "range", "Moving") else "Fixed"
-        return _range_features(feat, pos[et[0]][src], pos[et[2]][dst], sig[key])
-    ref_pose = np.zeros((len(src), 4))
-    obs_pose = ref_pose if et[0] == "Ref" else base[src]
-    tgt = np.zeros((len(src), 3)) if et[2] == "Fixed" else base[dst][:, :3]
-    return _bearing_features(feat, obs_pose, tgt)
-
-
-def graph_from_problem(problem: Problem, dtype: torch.dtype = torch.float32
-                       ) -> tuple[dict[str, Tensor], EdgeDict]:
-    """Tensors of one :class:`~amber_loc.problem.Problem` (features: module docstring).
-
-    Returns:
-        ``x_dict`` {type: (N_type, NODE_DIMS[type])} plus ``"Base_prior"`` (B, 4) and
-        ``"Moving_prior"`` (B T, 3), and ``edge_dict`` {(src, rel, dst): (edge_index (2, E)
-        long, edge_attr (E, EDGE_DIMS[rel]))} for every relation of :data:`EDGE_TYPES`
-        (possibly with E = 0).
-    """
-    nodes = _node_features(problem)
-    sig = _range_sigmas(problem)
-    x_dict = {k: torch.as_tensor(v, dtype=dtype) for k, v in nodes.items()}
-    edge_dict: EdgeDict = {}
-    for et, (src, dst, feat) in problem.edges().items():
-        src = np.asarray(src, np.int64).reshape(-1)
-        dst = np.asarray(dst, np.int64).reshape(-1)
-        attr = _edge_features(problem, nodes, et, src, dst, np.asarray(feat, float), sig)
-        index = torch.as_tensor(np.stack([src, dst]))
-        edge_dict[et] = (index, torch.as_tensor(attr.reshape(-1, EDGE_DIMS[et[1]]), dtype=dtype))
-    return x_dict, edge_dict
-
-
-def batch_graphs(graphs: Sequence[tuple[Mapping[str, Tensor],
-                                        Mapping[EdgeType, tuple[Tensor, Tensor]]]]
-                 ) -> tuple[dict[str, Tensor], EdgeDict, dict[str, Tensor]]:
-    """Concatenate graphs into one disjoint graph (PyG-style batching).
-
-    Node rows are stacked per type and every edge index is shifted by the node counts of the
-    preceding graphs (source and destination types separately).
-
-    Returns:
-        ``x_dict``, ``edge_dict`` and ``batch_index_dict`` {type: (N_type,) graph of each node}.
-    Raises:
-        ValueError: on an empty list.
-    """
-    if not graphs:
-        raise ValueError("batch_graphs needs at least one graph")
-    types = list(dict.fromkeys(t for x, _ in graphs for t in x))
-    rels = list(dict.fromkeys(et for _, e in graphs for et in e))
-    offsets = {t: 0 for t in types}
-    xs: dict[str, list[Tensor]] = {t: [] for t in types}
-    batch: dict[str, list[Tensor]] = {t: [] for t in types}
-    idx: dict[EdgeType, list[Tensor]] = {et: [] for et in rels}
-    attr: dict[EdgeType, list[Tensor]] = {et: [] for et in rels}
-    for g, (x_dict, edge_dict) in enumerate(graphs):
-        for et, (ei, ea) in edge_dict.items():
-            shift = torch.tensor([[offsets.get(et[0], 0)], [offsets.get(et[2], 0)]],
-                                 dtype=ei.dtype, device=ei.device)
-            idx[et].append(ei + shift)
-            attr[et].append(ea)
-        for t, x in x_dict.items():
-            xs[t].append(x)
-            batch[t].append(torch.full((x.shape[0],), g, dtype=torch.long, device=x.device))
-            offsets[t] += x.shape[0]
-    return ({t: torch.cat(v) for t, v in xs.items()},
-            {et: (torch.cat(idx[et], 1), torch.cat(attr[et])) for et in rels},
-            {t: torch.cat(v) for t, v in batch.items()})

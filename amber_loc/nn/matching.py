@@ -156,11 +156,12 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 class AttentionalPropagation(nn.Module):
     """Masked multi-head attention message + residual merge ``f + MLP([f || m])`` (eq. 2).
 
-    Shapes: x (B, T, d) with T = Tp + Tc (priors first); ``groups`` a list of
-    (query slice, key slice, bias (B*h, Tq, Tk) additive mask: 0 allowed, NEG not, has_key
-    (B, Tq, 1) float). Every edge kind connects one set to one set (self / seq: P->P and
-    C->C; cross: P->C and C->P), so attention runs per set pair instead of over T x T. A query
-    with no allowed key gets a zero message.
+    Shapes: x (B, T, d) with T = Tp + Tc (priors first); ``groups`` = (pairs, has_key) with
+    pairs a list of (query slice, key slice, bias (B*h, Tq, Tk) additive mask: 0 allowed, NEG
+    not) whose query slices tile [0, T) in order, and has_key (B, T, 1) float. Every edge kind
+    connects one set to one set (self / seq: P->P and C->C; cross: P->C and C->P), so
+    attention runs per set pair instead of over T x T. A query with no allowed key gets a
+    zero message.
     """
 
     def __init__(self, dim: int, heads: int) -> None:
@@ -170,58 +171,93 @@ class AttentionalPropagation(nn.Module):
         self.out = nn.Linear(dim, dim)
         self.merge = _mlp([2 * dim, 2 * dim, dim])
 
-    def forward(self, x: torch.Tensor, groups: list) -> torch.Tensor:
-        b, t, d = x.shape
-        h, dh = self.heads, d // self.heads
-        q, k, v = self.qkv(x).view(b, t, 3, h, dh).permute(2, 0, 3, 1, 4).reshape(
-            3, b * h, t, dh)
+    def forward(self, x: torch.Tensor, groups: tuple[list, torch.Tensor],
+                nodes: tuple[torch.Tensor, int, int] | None = None,
+                ws: dict | None = None) -> torch.Tensor:
+        """x (B, T, d); or, with ``nodes`` = (index (N,) of the valid nodes in the flattened
+        (B*T) order, B, T), x (N, d) holds only the valid nodes and has_key is (N, 1): the
+        per-node maps (qkv, out, merge) then skip the padding, which never reaches a valid
+        node (its keys are masked) and is zeroed at the end. ``ws`` (inference only, with
+        ``nodes``): buffers reused by all layers of one forward (same kernels, no fresh
+        allocations of the large per-layer temporaries)."""
+        h_ = self.heads
+        d = x.shape[-1]
+        dh = d // h_
+        qkv = self.qkv(x)
+        if nodes is None:
+            b, t, _ = x.shape
+        else:
+            idx, b, t = nodes
+            if ws is None:
+                qkv = qkv.new_zeros((b * t, 3 * d)).index_copy(0, idx, qkv)
+            else:  # padding rows of the buffer stay zero
+                qkv = ws["qkv"].index_copy_(0, idx, qkv)
+        heads = qkv.view(b, t, 3, h_, dh).permute(2, 0, 3, 1, 4)
+        if ws is None:
+            q, k, v = heads.reshape(3, b * h_, t, dh)
+        else:
+            q, k, v = ws["qkvh"].copy_(heads).view(3, b * h_, t, dh)
+        pairs, has_key = groups
+        scale = 1.0 / math.sqrt(dh)
         parts = []
-        for qs, ks, bias, has_key in groups:
-            att = torch.baddbmm(bias, q[:, qs], k[:, ks].transpose(1, 2),
-                                alpha=1.0 / math.sqrt(dh)).softmax(-1)
-            msg = torch.bmm(att, v[:, ks]).view(b, h, -1, dh).transpose(1, 2)
-            parts.append(msg.reshape(b, -1, d) * has_key)
-        msg = self.out(torch.cat(parts, 1))
-        return x + self.merge(torch.cat([x, msg], -1))
+        for qs, ks, bias in pairs:
+            kt = k[:, ks].transpose(1, 2)
+            if ws is None:
+                att = torch.baddbmm(bias, q[:, qs], kt, alpha=scale).softmax(-1)
+            else:
+                key = tuple(bias.shape)
+                if key not in ws:
+                    ws[key] = (bias.new_empty(key), bias.new_empty(key))
+                s_buf, p_buf = ws[key]
+                torch.baddbmm(bias, q[:, qs], kt, alpha=scale, out=s_buf)
+                att = torch._softmax(s_buf, -1, False, out=p_buf)
+            parts.append(torch.bmm(att, v[:, ks]))
+        msg = parts[0] if len(parts) == 1 else torch.cat(parts, 1)  # (B*h, T, dh)
+        msg = msg.view(b, h_, t, dh).transpose(1, 2)
+        msg = msg.reshape(b, t, d) if nodes is None else msg.reshape(b * t, d)[nodes[0]]
+        return x + self.merge(torch.cat([x, self.out(msg * has_key)], -1))
 
 
-def _attention_groups(kinds: list[torch.Tensor], t_prior: int, heads: int,
-                      dtype: torch.dtype) -> dict[str, list]:
-    """Per edge kind, the (query slice, key slice, bias (B*heads, Tq, Tk), has_key (B, Tq, 1))
-    groups of :class:`AttentionalPropagation` from the (B, T, T) self / cross / seq masks."""
-    t = kinds[0].shape[1]
-    sp, sc = slice(0, t_prior), slice(t_prior, t)
-    pairs = {"self": ((sp, sp), (sc, sc)), "cross": ((sp, sc), (sc, sp)),
-             "seq": ((sp, sp), (sc, sc))}
-    out = {}
-    for kind, m in zip(("self", "cross", "seq"), kinds, strict=True):
-        groups = []
-        for qs, ks in pairs[kind]:
-            sub = m[:, qs, ks]
-            bias = torch.zeros(sub.shape, dtype=dtype, device=m.device).masked_fill_(~sub, NEG)
-            groups.append((qs, ks, bias.repeat_interleave(heads, 0),
-                           sub.any(-1, keepdim=True).to(dtype)))
-        out[kind] = groups
-    return out
+def _attention_groups(prior_mask: torch.Tensor, cand_mask: torch.Tensor, heads: int,
+                      dtype: torch.dtype
+                      ) -> tuple[torch.Tensor, dict[str, tuple[list, torch.Tensor]]]:
+    """Node validity (B, T) and, per edge kind, the ([(query slice, key slice, bias
+    (B*heads, Tq, Tk))], has_key (B, T, 1)) groups of :class:`AttentionalPropagation`, for the
+    flattened node order [priors (w, r) ..., candidates (w, k) ...] (computed once per
+    forward, shared by all layers of a kind).
 
-
-def _edge_masks(prior_mask: torch.Tensor, cand_mask: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Node validity (B, T) and allowed self / cross / seq attention (B, T, T) each, for the
-    flattened node order [priors (w, r) ..., candidates (w, k) ...]."""
+    Edges: self = same set, same frame; cross = other set, same frame; seq = same set, other
+    frame; all between valid nodes. Only the four set-pair blocks are built (P->P, C->C, P->C,
+    C->P), as 0 / 1 float products (exact), never the full (B, T, T) boolean masks."""
     b, w, r = prior_mask.shape
     k = cand_mask.shape[2]
     dev = prior_mask.device
-    valid = torch.cat([prior_mask.reshape(b, w * r), cand_mask.reshape(b, w * k)], 1)
-    is_prior = torch.cat([torch.ones(w * r, dtype=torch.bool, device=dev),
-                          torch.zeros(w * k, dtype=torch.bool, device=dev)])
-    frame = torch.cat([torch.arange(w, device=dev).repeat_interleave(r),
-                       torch.arange(w, device=dev).repeat_interleave(k)])
-    same_set = is_prior[:, None] == is_prior[None, :]
-    same_frame = frame[:, None] == frame[None, :]
-    pair = valid[:, :, None] & valid[:, None, :]
-    return (valid, pair & (same_set & same_frame), pair & (~same_set & same_frame),
-            pair & (same_set & ~same_frame))
+    pv, cv = prior_mask.reshape(b, w * r), cand_mask.reshape(b, w * k)
+    valid = torch.cat([pv, cv], 1)
+    pf, cf = pv.to(dtype), cv.to(dtype)
+    fr = torch.arange(w, device=dev)
+    fr_p, fr_c = fr.repeat_interleave(r), fr.repeat_interleave(k)
+    same_pp = (fr_p[:, None] == fr_p[None, :]).to(dtype)
+    same_cc = (fr_c[:, None] == fr_c[None, :]).to(dtype)
+    same_pc = (fr_p[:, None] == fr_c[None, :]).to(dtype)
+    pair_pp, pair_cc = pf[:, :, None] * pf[:, None, :], cf[:, :, None] * cf[:, None, :]
+    cross_pc = pf[:, :, None] * cf[:, None, :] * same_pc
+    allowed = {"self": (pair_pp * same_pp, pair_cc * same_cc),
+               "cross": (cross_pc, cross_pc.transpose(1, 2)),
+               "seq": (pair_pp * (1.0 - same_pp), pair_cc * (1.0 - same_cc))}
+    sp, sc = slice(0, w * r), slice(w * r, w * (r + k))
+    keys = {"self": (sp, sc), "cross": (sc, sp), "seq": (sp, sc)}
+    out = {}
+    for kind, (m_p, m_c) in allowed.items():
+        groups = []
+        for qs, ks, m in ((sp, keys[kind][0], m_p), (sc, keys[kind][1], m_c)):
+            tq, tk = m.shape[1:]
+            # allowed 1 -> 0, not allowed 0 -> NEG (exactly), one copy per head
+            bias = (m[:, None].expand(b, heads, tq, tk) - 1.0).mul_(-NEG)
+            groups.append((qs, ks, bias.reshape(b * heads, tq, tk).contiguous()))
+        has_key = torch.cat([m_p.sum(-1, keepdim=True), m_c.sum(-1, keepdim=True)], 1) > 0
+        out[kind] = (groups, has_key.to(dtype))
+    return valid, out
 
 
 def gate_priors(x: MatchInput, gate_deg: float | None, gate_sigmas: float | None = None
@@ -408,17 +444,31 @@ class MatchingNetwork(nn.Module):
         p_in = torch.cat([x.prior_vec, aux, torch.ones((b, w, r, 1), dtype=dt, device=dev)], -1)
         c_in = torch.cat([x.cand_vec, torch.zeros((b, w, k, AUX_DIM + 1), dtype=dt,
                                                   device=dev)], -1)
-        ages = torch.arange(w, device=dev)
-        fp = self.encoder(p_in) + self.set_emb.weight[0] + self.age_emb(ages)[None, :, None]
-        fc = self.encoder(c_in) + self.set_emb.weight[1] + self.age_emb(ages)[None, :, None]
-        h = torch.cat([fp.reshape(b, w * r, -1), fc.reshape(b, w * k, -1)], 1)
-        valid, *kinds = _edge_masks(x.prior_mask, x.cand_mask)
-        masks = _attention_groups(kinds, w * r, self.config.heads, h.dtype)
+        # one encoder pass over both sets; node order [priors (w, r) ..., candidates (w, k)]
+        h = self.encoder(torch.cat([p_in.reshape(b, w * r, -1), c_in.reshape(b, w * k, -1)], 1))
+        ages = self.age_emb.weight[:w]
+        set_emb = torch.cat([self.set_emb.weight[:1].expand(w * r, -1),
+                             self.set_emb.weight[1:].expand(w * k, -1)])
+        age_emb = torch.cat([ages.repeat_interleave(r, 0), ages.repeat_interleave(k, 0)])
+        h = h + set_emb + age_emb
+        valid, masks = _attention_groups(x.prior_mask, x.cand_mask, self.config.heads, h.dtype)
+        # only the valid nodes go through the per-node maps (see AttentionalPropagation)
+        t, d = h.shape[1], h.shape[2]
+        idx = valid.reshape(-1).nonzero()[:, 0]
+        nodes = (idx, b, t)
+        packed = {kind: (groups, has_key.reshape(b * t, 1)[idx])
+                  for kind, (groups, has_key) in masks.items()}
+        hp = h.reshape(b * t, d)[idx]
+        ws = None
+        if not torch.is_grad_enabled():
+            heads = self.config.heads
+            ws = {"qkv": h.new_zeros((b * t, 3 * d)),
+                  "qkvh": h.new_empty((3, b, heads, t, d // heads))}
         for layer, kind in zip(self.layers, self.kinds, strict=True):
             if kind == "seq" and w == 1:
                 continue
-            h = layer(h, masks[kind])
-        h = h * valid[..., None].to(h.dtype)
+            hp = layer(hp, packed[kind], nodes, ws)
+        h = hp.new_zeros((b * t, d)).index_copy(0, idx, hp).view(b, t, d)
         return h[:, : w * r].reshape(b, w, r, -1), h[:, w * r:].reshape(b, w, k, -1)
 
     def _scores(self, fp: torch.Tensor, fc: torch.Tensor, x: MatchInput | None = None,

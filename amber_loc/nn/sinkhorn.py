@@ -14,6 +14,7 @@ rows / columns valid). In the output, masked entries are exactly :data:`NEG`.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 __all__ = ["NEG", "log_optimal_transport", "mutual_matches"]
@@ -94,7 +95,54 @@ def _scaling_iterations(z: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Ten
                         iters: int, tol: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The same potentials by matrix scaling in float64 (inference: two batched mat-vecs per
     iteration instead of two log-sum-exps; scores are shifted by their maximum, so exp stays
-    in range for score spreads up to ~600)."""
+    in range for score spreads up to ~600).
+
+    The iterations run in NumPy on preallocated buffers: the problems are small (tens of rows
+    and columns), so the per-operation overhead of torch dominated; float64 throughout, same
+    updates, same early-stop test (every 10 iterations), so the potentials agree with the
+    torch loop to float64 rounding."""
+    if z.device.type != "cpu":
+        return _scaling_iterations_torch(z, log_mu, log_nu, iters, tol)
+    z64 = z.detach().numpy().astype(np.float64)
+    shift = z64.max(axis=(1, 2), keepdims=True)
+    kern = np.exp(z64 - shift)
+    kern_t = np.ascontiguousarray(kern.transpose(0, 2, 1))
+    mu = np.exp(log_mu.detach().numpy().astype(np.float64))[:, :, None]
+    nu = np.exp(log_nu.detach().numpy().astype(np.float64))[:, :, None]
+    a = np.ones_like(mu)
+    c = np.ones_like(nu)
+    ka = np.empty_like(mu)  # kern @ c
+    kc = np.empty_like(nu)  # kern^T @ a
+    tiny = 1e-300
+    live = mu > 0
+    mu_safe = np.maximum(mu, tiny)
+    fresh = False  # ka already holds kern @ c for the current c (from the tolerance test)
+    for it in range(iters):
+        if not fresh:
+            np.matmul(kern, c, out=ka)
+        fresh = False
+        np.maximum(ka, tiny, out=ka)
+        np.divide(mu, ka, out=a)
+        np.matmul(kern_t, a, out=kc)
+        np.maximum(kc, tiny, out=kc)
+        np.divide(nu, kc, out=c)
+        if tol > 0 and it % 10 == 9:
+            np.matmul(kern, c, out=ka)
+            fresh = True
+            err = np.where(live, np.abs(a * ka - mu) / mu_safe, 0.0)
+            if float(err.max()) <= tol:
+                break
+    u = np.log(np.maximum(a[:, :, 0], tiny)) - shift[:, :, 0]
+    v = np.log(np.maximum(c[:, :, 0], tiny))
+    if iters == 0:
+        u = np.zeros_like(u)
+    return (torch.from_numpy(np.maximum(u, NEG)).to(z.dtype),
+            torch.from_numpy(np.maximum(v, NEG)).to(z.dtype))
+
+
+def _scaling_iterations_torch(z: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+                              iters: int, tol: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_scaling_iterations` in torch (non-CPU tensors)."""
     z64 = z.double()
     shift = z64.amax((1, 2), keepdim=True)
     kern = torch.exp(z64 - shift)

@@ -12,11 +12,11 @@ Problem ``b`` has poses :math:`x_b \in \mathbb{R}^{M \times 4}` and cost
    :math:`g = \tilde J^T \tilde r` and :math:`\tilde r^T \tilde r`. Rows touching one free pose
    (priors, extrinsics, tag-anchor ranges, ranges to fixed robots) only add 4x4 diagonal blocks,
    summed per pose by a one-hot product. Fixed poses have zero rows and columns in :math:`H`;
-   an identity block is added there, so their step is 0. With ``M >= 10`` poses and the same
-   rows in every problem (:func:`_grid`), the dense product is replaced by a sparse assembly:
-   pair rows are grouped by pose pair, each pair's :math:`[J_i\ J_j]^T[J_i\ J_j\ r]` (8 x 9) is
-   summed over its rows and scattered into :math:`H` and :math:`g` (about 72 products per row
-   instead of :math:`(4M + 2)^2`).
+   an identity block is added there, so their step is 0. With ``M >= 10`` poses
+   (:func:`_grid`), the dense product is replaced by a sparse assembly: pair rows are grouped
+   by pose pair (per problem where the problems' rows differ, e.g. one view per robot), each
+   pair's :math:`[J_i\ J_j]^T[J_i\ J_j\ r]` (8 x 9) is summed over its rows and scattered
+   into :math:`H` and :math:`g` (about 72 products per row instead of :math:`(4M + 2)^2`).
 2. Damped system (Marquardt scaling with a floor): :math:`(H + \lambda\,\mathrm{diag}(\max(
    \mathrm{diag}\,H, d_{\min})))\,\delta = -g`, solved by batched Cholesky. If a factorization
    fails (not positive definite in floating point) :math:`\lambda` of that problem is raised
@@ -217,24 +217,25 @@ def _split(t: Tensor, d: int, k: int, k2: int) -> tuple[Tensor, Tensor]:
 _GRID_MIN_POSES = 10  # below, the dense product is cheaper
 
 
-def _grid(f: Factor, free: Tensor, k2: int) -> tuple[Factor, int, int] | None:
-    """Pair rows (the first ``k2``, both slots free) of a factor whose rows are the same in every
-    problem, as a grid of keys ``q < P`` (ordered pose pairs) with ``p`` rows each: the ``t``-th
-    row of key ``q`` is row ``q * p + t`` (keys with fewer rows are padded with inactive rows).
-    Returns the factor (reordered only where needed: often the given order already is a grid;
-    pair rows first, then the single rows) with ``p`` and ``P``, or None when the problems
-    differ or padding would more than double the rows."""
+def _grid(f: Factor, free: Tensor, k2: int) -> tuple[Factor, int, int, Tensor] | None:
+    """Pair rows (the first ``k2``, both slots free) of a factor as a grid of keys ``q < P``
+    (ordered pose pairs) with ``p`` rows each: the ``t``-th row of key ``q`` is row
+    ``q * p + t`` (keys with fewer rows are padded with inactive rows). Returns the factor
+    (reordered only where needed: often the given order already is a grid; pair rows first,
+    then the single rows) with ``p``, ``P`` and the pose pair of every key (B, P, 2), or None
+    when the problems differ or padding would more than double the rows (problems whose rows
+    differ, e.g. every robot's own view, get their own keys from :func:`_grid_batched`)."""
     b, k = f.indices.shape[:2]
-    if b > 1 and not (bool((f.indices == f.indices[:1]).all()) and
-                      bool((free == free[:1]).all()) and bool((f.active == f.active[:1]).all())):
-        return None
+    if b > 1 and not _same_rows(f, free):
+        return None  # (rows that differ per problem: _grid_batched, before _order_rows)
     ij = f.indices[0, :k2]
     key = ij[:, 0] * (int(ij.max()) + 1) + ij[:, 1]
     key_np = key.cpu().numpy()  # host: cheaper for these few small checks
     starts = np.flatnonzero(np.concatenate(([True], key_np[1:] != key_np[:-1])))
     runs = np.diff(np.append(starts, k2))
     if (runs == runs[0]).all() and np.unique(key_np).size == starts.size:
-        return f, int(runs[0]), int(starts.size)  # already a grid: consecutive equal runs
+        p0 = int(runs[0])  # already a grid: consecutive equal runs
+        return f, p0, int(starts.size), ij[::p0].unsqueeze(0).expand(b, -1, -1)
     uniq, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
     q, p = int(uniq.numel()), int(counts.max())
     if p * q > 2 * k2:
@@ -247,7 +248,61 @@ def _grid(f: Factor, free: Tensor, k2: int) -> tuple[Factor, int, int] | None:
     index = torch.cat((pos.reshape(-1), torch.arange(k2, k, device=key.device)))
     valid_all = torch.cat((valid.reshape(-1), torch.ones(k - k2, dtype=torch.bool,
                                                           device=key.device)))
-    return f.select_rows(index.expand(b, -1), valid_all.expand(b, -1)), p, q
+    keys = ij[pos[:, 0]].unsqueeze(0).expand(b, -1, -1)
+    return f.select_rows(index.expand(b, -1), valid_all.expand(b, -1)), p, q, keys
+
+
+def _same_rows(f: Factor, free: Tensor) -> bool:
+    """Every problem has the rows of the first (indices, free slots, activity)."""
+    return bool((f.indices == f.indices[:1]).all()) and bool((free == free[:1]).all()) and \
+        bool((f.active == f.active[:1]).all())
+
+
+def _grid_batched(f: Factor, free: Tensor) -> tuple[Factor, int, int, Tensor] | None:
+    """:func:`_order_rows` and :func:`_grid` in one row selection for problems whose rows
+    differ: per problem, its active pair rows (both slots free) grouped by key (ordered pose
+    pair), ``P`` the most keys and ``p`` the most rows of a key over all problems (missing keys
+    and rows are inactive padding, key pose pair (0, 1): their zero contributions change
+    nothing; inactive pair rows are dropped, they contribute nothing either), then its single
+    rows in order, padded to the most of any problem. Returns the factor, ``p``, ``P`` and the
+    keys' pose pairs (B, P, 2), or None where padding would more than double the pair rows.
+    Host NumPy, once per solve."""
+    b, k = f.indices.shape[:2]
+    ind = f.indices.cpu().numpy()
+    is_pair = free.all(-1).cpu().numpy()
+    use = is_pair & f.active.cpu().numpy()
+    n_use = use.sum(1)
+    if not n_use.any():
+        return None
+    big = np.iinfo(np.int64).max
+    key = np.where(use, ind[..., 0] * (int(ind.max()) + 1) + ind[..., 1], big)
+    order = np.argsort(key, axis=1, kind="stable")
+    sk = np.take_along_axis(key, order, 1)
+    su = np.take_along_axis(use, order, 1)
+    new = su & np.concatenate((np.ones((b, 1), bool), sk[:, 1:] != sk[:, :-1]), axis=1)
+    kid = np.cumsum(new, axis=1) - 1
+    col = np.arange(k)
+    pos_in = col - np.maximum.accumulate(np.where(new, col, 0), axis=1)
+    q, p = int(new.sum(1).max()), int(pos_in[su].max()) + 1
+    if p * q > 2 * int(n_use.max()):
+        return None
+    bb, tt = np.nonzero(su)
+    index = np.zeros((b, q, p), np.int64)
+    valid = np.zeros((b, q, p), bool)
+    index[bb, kid[bb, tt], pos_in[bb, tt]] = order[bb, tt]
+    valid[bb, kid[bb, tt], pos_in[bb, tt]] = True
+    keys = np.zeros((b, q, 2), np.int64)
+    keys[..., 1] = 1
+    keys[bb, kid[bb, tt]] = ind[bb, order[bb, tt]]
+    single = ~is_pair
+    n_single = single.sum(1)
+    k1 = int(n_single.max())
+    s_index = np.argsort(is_pair, axis=1, kind="stable")[:, :k1]  # single rows first, in order
+    s_valid = np.arange(k1) < n_single[:, None]
+    dev = f.indices.device
+    index_all = torch.from_numpy(np.concatenate((index.reshape(b, q * p), s_index), 1)).to(dev)
+    valid_all = torch.from_numpy(np.concatenate((valid.reshape(b, q * p), s_valid), 1)).to(dev)
+    return f.select_rows(index_all, valid_all), p, q, torch.from_numpy(keys).to(dev)
 
 
 def _grid_gram(pair: Tensor, d: int, p: int, q: int) -> Tensor:
@@ -293,11 +348,15 @@ class _System:
         for f in factors:
             a, d = f.arity, f.dim
             free = self._free_slots(f, fixed_ext)
-            ordered, k2 = _order_rows(f, free.all(-1) if a == 2 else
-                                      torch.zeros_like(free[..., 0]))
-            if ordered is not f:
-                f, free = ordered, self._free_slots(ordered, fixed_ext)
-            grid = _grid(f, free, k2) if a == 2 and k2 and m >= _GRID_MIN_POSES else None
+            grid = None
+            if a == 2 and m >= _GRID_MIN_POSES and b > 1 and not _same_rows(f, free):
+                grid = _grid_batched(f, free)  # per problem keys, rows ordered at once
+            if grid is None:
+                ordered, k2 = _order_rows(f, free.all(-1) if a == 2 else
+                                          torch.zeros_like(free[..., 0]))
+                if ordered is not f:
+                    f, free = ordered, self._free_slots(ordered, fixed_ext)
+                grid = _grid(f, free, k2) if a == 2 and k2 and m >= _GRID_MIN_POSES else None
             if grid is not None:
                 f, k2 = grid[0], grid[1] * grid[2]
                 free = self._free_slots(f, fixed_ext)
@@ -330,16 +389,17 @@ class _System:
             group = _Group(f, k2, k1, gather_index, pair_cols, pair_rows, single_rows,
                            single_pose, scale)
             if grid is not None:
-                p, q = grid[1], grid[2]
-                i, j = idx[0, :k2:p, 0], idx[0, :k2:p, 1]  # key q: the rows q * p + t, t < p
-                comp = torch.arange(4, device=dev)
-                rows = torch.cat((4 * i[None] + comp[:, None], 4 * j[None] + comp[:, None]))
-                cols = torch.cat((rows, torch.full((1, q), -1, dtype=rows.dtype, device=dev)))
-                flat = torch.where(cols[None] >= 0, rows[:, None] * self.n + cols[None],
-                                   self.n * self.n + rows[:, None])  # (8, 9, P)
+                p, q, keys = grid[1], grid[2], grid[3]
+                i, j = keys[..., 0], keys[..., 1]  # (B, P); key q: the rows q * p + t, t < p
+                comp = torch.arange(4, device=dev)[:, None]
+                rows = torch.cat((4 * i[:, None] + comp, 4 * j[:, None] + comp), 1)  # (B, 8, P)
+                cols = torch.cat((rows, torch.full((b, 1, q), -1, dtype=rows.dtype, device=dev)),
+                                 1)
+                flat = torch.where(cols[:, None] >= 0, rows[:, :, None] * self.n + cols[:, None],
+                                   self.n * self.n + rows[:, :, None])  # (B, 8, 9, P)
                 if b == 1:
-                    flat = flat.permute(2, 0, 1)  # the order of _grid_gram for B = 1
-                group.grid, group.grid_index = (p, q), flat.reshape(1, 72 * q).expand(b, -1)
+                    flat = flat.permute(0, 3, 1, 2)  # the order of _grid_gram for B = 1
+                group.grid, group.grid_index = (p, q), flat.reshape(b, 72 * q).contiguous()
             else:
                 pair_rows += k2 * d
             self.groups.append(group)

@@ -15,8 +15,9 @@ batched call per stage:
    an upper bound, ``nearest`` handcraft matcher, ``none``); the estimate's ``info`` says which.
 4. **CPGO**: ``cpgo_iterations`` LM iterations from the prior with this frame's observations:
    a refined prior for the network.
-5. **EGAT** on the unified graph of each view (:func:`~amber_loc.nn.egat.graph_from_problem`):
-   corrections to the prior poses and their variances.
+5. **EGAT** on the unified graph of each view
+   (:func:`~amber_loc.nn.egat_graph.graphs_from_problems`): corrections to the prior poses and
+   their variances, taken only on coordinates the frame observes (:func:`keep_unobservable`).
 6. **RPGO**: LM from the EGAT poses with the EGAT poses as a prior weighted by the EGAT
    variances, plus the observations; its poses and marginal covariances are the estimate.
 
@@ -38,12 +39,13 @@ import torch
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from ..model import AnyAmberModel
-from ..nn.egat import batch_graphs, graph_from_problem
+from ..nn.egat import graphs_from_problems
 from ..problem import Problem
 from .base import Estimate
 from .pgo import PGOOptions, PGOTracker, single_thread, solve_problems
 
-__all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "update_many"]
+__all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "keep_unobservable",
+           "update_many"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,8 @@ class AnyAmberOptions:
         cpgo_iterations, rpgo_iterations: LM iterations of the two optimizers (>= 1).
         range_sigma_floor: lower bound (m) on the GRU's range sigma in the optimizers.
         egat_var_floor: lower bound (m^2, rad^2) on EGAT's variances in the RPGO prior.
+        egat_observed_only: take EGAT's output only on coordinates the frame observes
+            (:func:`keep_unobservable`); ``False`` takes all of it (the paper's pipeline).
         egat_range_sigma: range sigma (m) written into EGAT's graph (it was pretrained with the
             fixed 0.1 m of raw ranges; the GRU's own sigmas would be out of its training
             distribution); ``None`` passes the GRU's sigmas through.
@@ -76,6 +80,7 @@ class AnyAmberOptions:
     egat_range_sigma: float | None = 0.1
     range_mode: str = "filtered"
     raw_gate: float = 3.0
+    egat_observed_only: bool = True
     pgo: PGOOptions = field(default_factory=PGOOptions)
 
     def __post_init__(self) -> None:
@@ -119,15 +124,32 @@ ABLATIONS: dict[str, dict[str, bool]] = {  # paper Table III rows
 }
 
 
+def keep_unobservable(prob: Problem, pose: np.ndarray, var: np.ndarray,
+                      floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """The RPGO prior from EGAT's poses (B, 4) and variances (B, 4): a diagonal covariance
+    (variances at least ``floor``), except on coordinates this frame cannot observe
+    (``prob.observable`` False, e.g. the yaw of a single-tag robot that sees no one), which keep
+    the input prior and its variance: EGAT's confident guess there would override what
+    odometry and earlier frames know (``examples/loop_headings.py``: in the anchored lab,
+    headings more than 30 deg off in 32 % of robot-frames without this, 14 % with it)."""
+    obs = prob.observable.astype(bool)
+    var_in = np.diagonal(prob.prior_cov, axis1=1, axis2=2)
+    cov = np.zeros((pose.shape[0], 4, 4))
+    idx = np.arange(4)
+    cov[:, idx, idx] = np.where(obs, np.maximum(var, floor), var_in)
+    return np.where(obs, pose, prob.prior), cov
+
+
 def egat_forward(model: AnyAmberModel, problems: list[Problem]) -> tuple[list[torch.Tensor],
                                                                           list[torch.Tensor]]:
     """EGAT over a list of problems in one batched graph (grad enabled if the caller's is).
 
     Returns per problem the Base poses (B_p, 4) and variances (B_p, 4) as float32 tensors.
+    The graph is built for all problems at once (:func:`~amber_loc.nn.egat.graphs_from_problems`,
+    the same as batching :func:`~amber_loc.nn.egat.graph_from_problem` of each).
     """
-    graphs = [graph_from_problem(p) for p in problems]  # (sigma override: AnyAmberTracker)
-    x, e, _ = batch_graphs(graphs)
-    out = model.egat(x, e)
+    x, e = graphs_from_problems(problems)  # (sigma override: AnyAmberTracker)
+    out = model.egat(x, e, base_only=True)
     counts = [p.num_base for p in problems]
     return list(torch.split(out["base_pose"], counts)), list(torch.split(out["base_var"], counts))
 
@@ -189,7 +211,7 @@ class AnyAmberTracker(PGOTracker):
 
     def _egat(self, problems: list[Problem]) -> list[Problem]:
         """Problems whose prior is EGAT's output (falls back to the input where not finite)."""
-        with torch.no_grad():
+        with torch.inference_mode():
             poses, var = egat_forward(self.model, self._egat_inputs(problems))
         out = []
         for prob, pt, st in zip(problems, poses, var):
@@ -197,10 +219,10 @@ class AnyAmberTracker(PGOTracker):
             if not (np.isfinite(p).all() and np.isfinite(s).all()) or prob.range_i.size == 0:
                 out.append(prob)  # no range: nothing fixes the scale EGAT corrects against
                 continue
-            cov = np.zeros((p.shape[0], 4, 4))
-            idx = np.arange(4)
-            cov[:, idx, idx] = np.maximum(s, self.aopt.egat_var_floor)
-            out.append(replace(prob, prior=p, prior_cov=cov))
+            obs = prob.observable if self.aopt.egat_observed_only else np.ones_like(p)
+            prior, cov = keep_unobservable(replace(prob, observable=obs), p, s,
+                                           self.aopt.egat_var_floor)
+            out.append(replace(prob, prior=prior, prior_cov=cov))
         return out
 
     def _egat_inputs(self, problems: list[Problem]) -> list[Problem]:

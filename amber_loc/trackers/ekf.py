@@ -94,10 +94,16 @@ def multilaterate(anchors: np.ndarray, ranges: np.ndarray,
 def robust_multilaterate(anchors: np.ndarray, ranges: np.ndarray, fixed_z: float | None,
                          inlier_m: float, rng: np.random.Generator) -> np.ndarray | None:
     """:func:`multilaterate` on random minimal-plus-one subsets; the fit with most inliers,
-    refitted on them."""
+    refitted on them. With no more ranges than unknowns + 1 there is nothing to vote with: the
+    one fit is kept only if every range is within ``3 inlier_m`` of it (the linear solve of
+    range *differences* can land far away, 290 m in one anchored-lab episode, when one of four
+    ranges is an outlier)."""
     need = (3 if fixed_z is not None else 4)
-    if len(ranges) <= need:
-        return multilaterate(anchors, ranges, fixed_z)
+    if len(ranges) <= need:  # no redundancy to vote with: keep the fit only if it explains them
+        p = multilaterate(anchors, ranges, fixed_z)
+        fits = p is not None and np.abs(np.linalg.norm(anchors - p, axis=1) - ranges).max() \
+            < 3.0 * inlier_m
+        return p if fits else None
     best, best_in = None, np.zeros(len(ranges), bool)
     for _ in range(24):
         pick = rng.choice(len(ranges), need, replace=False)
@@ -152,15 +158,16 @@ class EKFTracker:
         rejected = 0
         for i in range(n):
             rows = self._ranges_of(frame, i)
+            received = len(rows[2])  # ranges (rows[0] holds the (K, 3) tag offsets)
             accepted = False
             if not self.alive[i]:
                 self._init(frame, i, rows)
                 accepted = bool(self.alive[i])
-            elif rows[0].size:
+            elif received:
                 bad = self._correct(i, *rows)
                 rejected += bad
-                accepted = bad < rows[0].size
-            if rows[0].size and accepted:
+                accepted = bad < received
+            if received and accepted:
                 self.last_fix[i] = frame.time
             if self.alive[i] and frame.time - self.last_fix[i] > self.opt.reinit_after:
                 self.alive[i] = False

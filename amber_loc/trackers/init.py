@@ -1,7 +1,7 @@
 """Initialization and prediction shared by the optimization trackers.
 
-* :func:`init_map_poses` — map frame: robust multilateration of every tag, then each pose from
-  its tags (see :mod:`amber_loc.trackers.ekf`).
+* :func:`init_map_poses` / :func:`locate_robots` — map frame: robust multilateration of every
+  tag, then each pose from its tags (see :mod:`amber_loc.trackers.ekf`).
 * :func:`init_relative_poses` — a robot's frame without anchors: classical MDS on the mean
   robot-robot ranges (gaps filled by shortest paths), then the rotation/reflection that best
   explains the reference robot's own (anonymous) bearings, checked on a grid of angles.
@@ -20,20 +20,30 @@ from amber_env.measurements import MeasurementFrame
 from ..problem import REF_MAP, to_reference
 from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
 
-__all__ = ["init_map_poses", "init_relative_poses", "propagate", "pair_ranges",
+__all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "pair_ranges",
            "resolve_rotation", "bearing_matches", "vote_yaws"]
+
+
+def locate_robots(frame: MeasurementFrame, robots, rng: np.random.Generator,
+                  ground_z: float = 0.0, inlier_m: float = 0.5) -> dict[int, tuple | None]:
+    """Per robot of ``robots``, its (pose (4,), variance (4,)) fix from this frame's tag-anchor
+    ranges (:func:`~.ekf.locate_robot`), None when it has too few of them."""
+    lay = frame.layout
+    coplanar = anchors_coplanar(lay.anchor_positions) if lay.num_anchors else True
+    out: dict[int, tuple | None] = {}
+    for i in robots:
+        _, anchors, ranges, tags = anchor_ranges_of(frame, int(i))
+        out[int(i)] = locate_robot(anchors, ranges, tags, lay.tag_offsets, coplanar, ground_z,
+                                   inlier_m, rng)
+    return out
 
 
 def init_map_poses(frame: MeasurementFrame, rng: np.random.Generator, ground_z: float = 0.0,
                    inlier_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 4) poses and (N,) bool success from tag-anchor ranges (:func:`~.ekf.locate_robot`)."""
-    lay = frame.layout
-    coplanar = anchors_coplanar(lay.anchor_positions) if lay.num_anchors else True
-    poses, found = np.zeros((lay.num_robots, 4)), np.zeros(lay.num_robots, bool)
-    for i in range(lay.num_robots):
-        _, anchors, ranges, tags = anchor_ranges_of(frame, i)
-        fix = locate_robot(anchors, ranges, tags, lay.tag_offsets, coplanar, ground_z, inlier_m,
-                           rng)
+    """(N, 4) poses and (N,) bool success from tag-anchor ranges (:func:`locate_robots`)."""
+    n = frame.layout.num_robots
+    poses, found = np.zeros((n, 4)), np.zeros(n, bool)
+    for i, fix in locate_robots(frame, range(n), rng, ground_z, inlier_m).items():
         if fix is not None:
             poses[i], found[i] = fix[0], True
     return poses, found

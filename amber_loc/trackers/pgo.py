@@ -19,7 +19,9 @@ solved in ONE batched Levenberg-Marquardt call):
    ranges whose innovation against the prior exceeds ``gate_sigma`` predicted sigmas are dropped
    (``gate_frames="map"``: in map-frame views only; measured on the eight scenes: tunnel-drive
    2.03 -> 0.42 m, tunnel-fly 2.84 -> 1.05, sim-circle 0.66 -> 0.51, while gating robot-frame
-   views hurt the lab scenes, 1.80 -> 2.84 m); robot-frame views whose tags all lie on the body
+   views hurt the lab scenes, 1.80 -> 2.84 m; a map-frame robot whose anchor ranges are mostly
+   dropped for ``lost_frames`` frames in a row is located afresh by multilateration, so a wrong
+   fix cannot gate out the truth for good); robot-frame views whose tags all lie on the body
    x-axis are flipped to their mirror image when the bearings clearly prefer it
    (``mirror_check``, :func:`~.init.resolve_mirror`);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
@@ -50,9 +52,11 @@ from ..pgo import (
 )
 from ..problem import REF_MAP, ProblemBatch, batch_problems, build_problem
 from .base import UNKNOWN_VAR, Estimate, sanitize
+from .heading import MotionHeadingCheck
 from .init import (
     init_map_poses,
     init_relative_poses,
+    locate_robots,
     mirror_ambiguous,
     propagate,
     resolve_mirror,
@@ -98,6 +102,8 @@ class PGOOptions:
     robust: bool = True
     gate_sigma: float | None = 4.0
     gate_frames: str = "map"
+    lost_frames: int = 3
+    heading_check: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in ("lm", "gauss_newton"):
@@ -120,8 +126,10 @@ class PGOOptions:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"PGOOptions.{name}={v!r} must be a positive number")
-        if not isinstance(self.iterations, int) or self.iterations < 1:
-            raise ValueError(f"PGOOptions.iterations={self.iterations!r} must be an int >= 1")
+        for name in ("iterations", "lost_frames"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"PGOOptions.{name}={v!r} must be an int >= 1")
 
 
 def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
@@ -206,6 +214,8 @@ class PGOTracker:
         self.t_prev: float | None = None
         self._rng = np.random.default_rng(self.seed)
         self._matchers: dict[int, object] = {}  # per view, for matcher-method associations
+        self._lost = np.zeros((0, 0), np.int64)  # per view and robot: frames gated out in a row
+        self._headings: dict[int, MotionHeadingCheck] = {}  # per map-frame view
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -231,12 +241,67 @@ class PGOTracker:
             self.poses = np.zeros((refs.size, n, 4))
             self.cov = np.tile(UNKNOWN_VAR * np.eye(4), (refs.size, n, 1, 1))
             self.alive = np.zeros(refs.size, bool)
+            self._lost = np.zeros((refs.size, n), np.int64)
+            self._headings = {}
         dt = 0.0 if self.t_prev is None else frame.time - self.t_prev
         self.t_prev = frame.time
         if dt > self.opt.reinit_gap or dt < 0:
             self.alive[:] = False
+        self._check_headings(frame, dt)
         self._predict(frame, dt)
+        self._recover_lost(frame)
         return refs
+
+    def _check_headings(self, frame: MeasurementFrame, dt: float) -> None:
+        """Map-frame views with ``heading_check``: headings that disagree with the direction
+        the robot actually moved (:class:`~.heading.MotionHeadingCheck`) are turned by the
+        mismatch, their variance reset to 0.1 rad^2 and their correlations dropped."""
+        for v, ref in enumerate(self.refs):
+            if ref != REF_MAP or not self.opt.heading_check:
+                continue
+            check = self._headings.setdefault(v, MotionHeadingCheck())
+            if not self.alive[v]:
+                check.restart(self.poses[v])
+                continue
+            turn = check.update(self.poses[v], frame, dt)
+            hit = np.flatnonzero(np.isfinite(turn))
+            self.poses[v][hit, 3] = np.angle(np.exp(1j * (self.poses[v][hit, 3] + turn[hit])))
+            self.cov[v][hit, 3, :] = 0.0
+            self.cov[v][hit, :, 3] = 0.0
+            self.cov[v][hit, 3, 3] = 0.1
+
+    def _recover_lost(self, frame: MeasurementFrame) -> None:
+        """Map-frame views: a robot whose tag-anchor ranges the gate rejects (at least 3
+        received, more than half rejected) for ``lost_frames`` frames in a row is located
+        afresh from this frame's anchor ranges. Without this, one wrong fix (a first frame with
+        an outlier, a 4-anchor solve with no redundancy) gates away every correct range after
+        it and is never corrected."""
+        if self.opt.gate_sigma is None:
+            return
+        lay, r = frame.layout, frame.ranges
+        for v, ref in enumerate(self.refs):
+            if ref != REF_MAP or not self.alive[v]:
+                continue
+            rejected = np.isnan(self._gated_view(frame, v, None, None))
+            ok = r.valid & (r.rx < lay.num_anchors) & (r.tx < lay.num_sensors)
+            owner = lay.sensor_owner[np.where(ok, r.tx, 0)]
+            got = np.bincount(owner[ok], minlength=lay.num_robots)
+            bad = np.bincount(owner[ok & rejected], minlength=lay.num_robots)
+            lost = (got >= 3) & (2 * bad > got)
+            self._lost[v] = np.where(lost, self._lost[v] + 1, 0)
+            for i in np.flatnonzero(self._lost[v] >= self.opt.lost_frames):
+                self._relocate(frame, v, int(i))
+
+    def _relocate(self, frame: MeasurementFrame, v: int, i: int) -> None:
+        """Robot ``i`` of map view ``v`` from this frame's anchor ranges (its covariance at
+        ``init_sigma``; left in place with that covariance when no fix is found)."""
+        s_pos, s_yaw = self.opt.init_sigma
+        fix = locate_robots(frame, [i], self._rng)[i]
+        if fix is not None:
+            yaw = self.poses[v][i, 3] if fix[1][3] > 1.0 else fix[0][3]  # single tag: no yaw
+            self.poses[v][i] = [*fix[0][:3], yaw]
+        self.cov[v][i] = np.diag([s_pos ** 2] * 3 + [s_yaw ** 2])
+        self._lost[v, i] = 0
 
     def _problems(self, frame: MeasurementFrame, truth: GroundTruth | None,
                   values: np.ndarray | list[np.ndarray] | None,

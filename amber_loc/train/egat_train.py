@@ -147,6 +147,26 @@ def _keep_ranges(frame_valid: np.ndarray, max_ranges: int | None,
     return mask
 
 
+def noisy_truth_problems(frame, refs: list[int], assoc: np.ndarray, truth: np.ndarray,
+                         noise: PriorNoise, rng: np.random.Generator,
+                         range_value: np.ndarray | None = None) -> list[Problem]:
+    """One problem per reference of ``refs`` with a noisy-truth prior (:func:`noisy_prior`);
+    problems that cannot be built (fewer fixed points than tags), have no Base robot or leave a
+    rotation gauge are skipped."""
+    out: list[Problem] = []
+    for ref in refs:
+        try:
+            p = build_problem(frame, ref, association=assoc, prior=truth, truth=truth,
+                              range_value=range_value)
+        except IndexError:  # problem._range_edges with fewer fixed points than tags
+            continue
+        if p.num_base == 0 or p.rotation_gauge:
+            continue
+        prior, cov = noisy_prior(p.truth, noise, rng)  # type: ignore[arg-type]
+        out.append(dataclasses.replace(p, prior=prior, prior_cov=cov))
+    return out
+
+
 def problems_from_sequence(seq: AmberSequence, rng: np.random.Generator, stride: int = 5,
                            robot_refs: int = 1, noise: PriorNoise | None = None,
                            start: int = 0, max_ranges: int | None = 256) -> list[Problem]:
@@ -165,16 +185,7 @@ def problems_from_sequence(seq: AmberSequence, rng: np.random.Generator, stride:
             refs += [int(r) for r in rng.choice(n, size=min(k, n), replace=False)]
         keep = _keep_ranges(frame.ranges.valid, max_ranges, rng)
         values = None if keep is None else np.where(keep, frame.ranges.value, np.nan)
-        for ref in refs:
-            try:
-                p = build_problem(frame, ref, association=assoc, prior=truth, truth=truth,
-                                  range_value=values)
-            except IndexError:  # problem._range_edges with fewer fixed points than tags
-                continue
-            if p.num_base == 0 or p.rotation_gauge:
-                continue
-            prior, cov = noisy_prior(p.truth, noise, rng)  # type: ignore[arg-type]
-            out.append(dataclasses.replace(p, prior=prior, prior_cov=cov))
+        out += noisy_truth_problems(frame, refs, assoc, truth, noise, rng, values)
     return out
 
 

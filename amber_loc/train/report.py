@@ -72,21 +72,15 @@ def _truth(seq: Sequence, t: int) -> np.ndarray:
 def truth_problems(seq: Sequence, rng: np.random.Generator, stride: int = 4,
                    noise: PriorNoise | None = None) -> list[Problem]:
     """Problems (map frame with anchors, else every robot as reference) with noisy priors."""
-    from .egat_train import noisy_prior
+    from .egat_train import noisy_truth_problems
 
     noise = PriorNoise() if noise is None else noise
-    out = []
+    out: list[Problem] = []
     lay = seq.layout
     refs = [REF_MAP] if lay.num_anchors else list(range(lay.num_robots))
     for t in range(0, len(seq), stride):
-        frame, truth = seq.frame(t), _truth(seq, t)
         assoc = seq.arrays["gt_bearing_robot"][t].astype(np.int64)
-        for ref in refs:
-            p = build_problem(frame, ref, association=assoc, prior=truth, truth=truth)
-            if p.num_base == 0 or p.rotation_gauge:
-                continue
-            prior, cov = noisy_prior(p.truth, noise, rng)  # type: ignore[arg-type]
-            out.append(dataclasses.replace(p, prior=prior, prior_cov=cov))
+        out += noisy_truth_problems(seq.frame(t), refs, assoc, _truth(seq, t), noise, rng)
     return out
 
 

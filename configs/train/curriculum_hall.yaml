@@ -1,0 +1,21 @@
+# The curriculum's 8 -> 16 stage in the 20 x 20 m cluttered hall, where a 16-robot wedge fits
+# (it does not in the 10 m lab), from agents/checkpoints/curriculum_16.zip. Ground truth in the loop.
+name: curriculum_hall
+scenario: cluttered_hall
+env: {max_steps: 200}
+robots: [8, 16]
+slots: 16
+tracker: oracle
+seed: 0
+init_policy: agents/checkpoints/curriculum_16.zip
+total_timesteps: 262144
+n_steps: 128
+batch_size: 512
+n_epochs: 10
+learning_rate: 0.0003
+gamma: 0.98
+curriculum_threshold: 0.8
+curriculum_window: 20
+checkpoint_every: 65536
+out_dir: out/train
+save_path: out/train/curriculum_hall.zip  # not shipped: worse than its start at 16 robots

@@ -1,0 +1,90 @@
+"""Position and heading errors of the trackers on control-loop episodes (the anchored lab).
+
+Records ``episodes`` episodes of the shipped oracle formation policy driving on ground truth,
+then replays every tracker on the same frames and prints, over all robot-frames, the median
+and 90th percentile of the x-y position error and of the heading error, and the fraction of
+headings more than 30 degrees off: what a controller that steers by its own heading feels.
+``anyamber-all-egat`` takes EGAT's output on every coordinate (``egat_observed_only=False``).
+
+    python examples/loop_headings.py --episodes 4
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def record(episodes: int, steps: int, scenario: str, seed: int) -> list[tuple[list, list]]:
+    """(frames, truths) per episode of the oracle policy (episode i uses seed + i)."""
+    from agents.evaluate import _make_env, load_policy
+    runner = load_policy("agents/checkpoints/formation_oracle.zip")
+    out = []
+    for e in range(episodes):
+        env = _make_env(runner, scenario, 4, "oracle", seed, steps)
+        obs, _ = env.reset(seed=seed + e)
+        u = env.unwrapped
+        frames, truths = [u.measurements()], [u.ground_truth()]
+        while env.agents:
+            obs, *_ = env.step(runner.act(obs, u.k))
+            frames.append(u.measurements())
+            truths.append(u.ground_truth())
+        out.append((frames, truths))
+    return out
+
+
+def trackers() -> dict[str, Callable[[], Any]]:
+    from amber_loc.trackers import PGOTracker
+    from amber_loc.trackers.anyamber import AnyAmberOptions, AnyAmberTracker
+    return {
+        "pgo": PGOTracker,
+        "anyamber": AnyAmberTracker,
+        "anyamber-all-egat": lambda: AnyAmberTracker(
+            options=AnyAmberOptions(egat_observed_only=False)),
+        "anyamber-raw": lambda: AnyAmberTracker(options=AnyAmberOptions(range_mode="raw")),
+    }
+
+
+def errors(make: Callable[[], Any], episodes: list[tuple[list, list]]) -> dict[str, float]:
+    xy, yaw = [], []
+    for frames, truths in episodes:
+        tracker = make()
+        for f, g in zip(frames, truths):
+            est = tracker.update(f)
+            xy.append(np.linalg.norm(est.poses[0, :, :2] - g.position[:, :2], axis=1))
+            yaw.append(np.abs(np.angle(np.exp(1j * (est.poses[0, :, 3] - g.yaw)))))
+    e, h = np.concatenate(xy), np.degrees(np.concatenate(yaw))
+    return {"xy_median_m": float(np.median(e)), "xy_p90_m": float(np.percentile(e, 90)),
+            "yaw_median_deg": float(np.median(h)), "yaw_p90_deg": float(np.percentile(h, 90)),
+            "yaw_over_30deg": float(np.mean(h > 30.0))}
+
+
+def main(episodes: int = 4, steps: int = 200, scenario: str = "anchored_lab",
+         seed: int = 1000, methods: str = "pgo,anyamber,anyamber-all-egat,anyamber-raw"
+         ) -> dict[str, dict[str, float]]:
+    torch.set_num_threads(1)
+    data = record(episodes, steps, scenario, seed)
+    table = trackers()
+    out = {}
+    for name in [m.strip() for m in methods.split(",") if m.strip()]:
+        if name not in table:
+            raise ValueError(f"methods: {name!r}; allowed {sorted(table)}")
+        out[name] = errors(table[name], data)
+        r = out[name]
+        print(f"{name:18s} x-y median {r['xy_median_m']:.3f} m, p90 {r['xy_p90_m']:.3f} m; "
+              f"heading median {r['yaw_median_deg']:.1f} deg, p90 {r['yaw_p90_deg']:.1f} deg, "
+              f"> 30 deg {100 * r['yaw_over_30deg']:.0f} %", flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser()
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--scenario", default="anchored_lab")
+    p.add_argument("--methods", default="pgo,anyamber,anyamber-all-egat,anyamber-raw")
+    main(**vars(p.parse_args()))
