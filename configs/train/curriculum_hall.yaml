@@ -1,5 +1,6 @@
 # The curriculum's 8 -> 16 stage in the 20 x 20 m cluttered hall, where a 16-robot wedge fits
 # (it does not in the 10 m lab), from agents/checkpoints/curriculum_16.zip. Ground truth in the loop.
+# Measured: 0.40 at 8 and 0.00 at 16 robots after this run (the start scores 0.90 / 0.40).
 name: curriculum_hall
 scenario: cluttered_hall
 env: {max_steps: 200}
@@ -8,11 +9,11 @@ slots: 16
 tracker: oracle
 seed: 0
 init_policy: agents/checkpoints/curriculum_16.zip
-total_timesteps: 262144
+total_timesteps: 1048576
 n_steps: 128
 batch_size: 512
-n_epochs: 10
-learning_rate: 0.0003
+n_epochs: 5
+learning_rate: 0.0001
 gamma: 0.98
 curriculum_threshold: 0.8
 curriculum_window: 20
