@@ -14,11 +14,13 @@ import math
 import os
 import typing
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+from .checked import Checked, choice, num
 
 __all__ = [
     "ObstacleConfig", "WorldConfig", "RobotConfig", "AnchorConfig", "UWBConfig",
@@ -30,56 +32,14 @@ MAX_ROBOTS, MAX_TAGS, MAX_ANCHORS = 32, 6, 36
 Vec3 = tuple[float, float, float]
 
 
-def _num(default: float, lo: float | None = None, hi: float | None = None, *,
-         lo_open: bool = False) -> Any:
-    """A numeric field with an inclusive (or left-open) allowed range."""
-    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open})
-
-
-def _choice(default: str, *choices: str) -> Any:
-    return field(default=default, metadata={"choices": choices})
-
-
-class _Checked:
-    """Validates numeric ranges and string choices declared in field metadata."""
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            _check_field(type(self).__name__, f, getattr(self, f.name))
-        self._check()
-
-    def _check(self) -> None:
-        """Cross-field checks of a section; overridden where needed."""
-
-
-def _check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
-    meta = f.metadata
-    if "choices" in meta and value not in meta["choices"]:
-        raise ValueError(f"{owner}.{f.name}={value!r} is not allowed; choose one of "
-                         f"{list(meta['choices'])}")
-    if "lo" not in meta:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{owner}.{f.name}={value!r} must be a number")
-    lo, hi = meta["lo"], meta["hi"]
-    bad = not math.isfinite(value) and value != math.inf
-    bad |= lo is not None and (value <= lo if meta["lo_open"] else value < lo)
-    bad |= hi is not None and value > hi
-    if bad:
-        left = "(" if meta["lo_open"] else "["
-        raise ValueError(f"{owner}.{f.name}={value!r} is out of range; allowed {left}"
-                         f"{lo if lo is not None else '-inf'}, "
-                         f"{hi if hi is not None else 'inf'}]")
-
-
 @dataclass(frozen=True)
-class ObstacleConfig(_Checked):
+class ObstacleConfig(Checked):
     """A static box (walls are thin boxes). ``height`` limits NLOS/occlusion to below it."""
 
     center: tuple[float, float] = (0.0, 0.0)
     size: tuple[float, float] = (1.0, 1.0)
-    angle_deg: float = _num(0.0, -360.0, 360.0)
-    height: float = _num(3.0, 0.0, 100.0, lo_open=True)
+    angle_deg: float = num(0.0, -360.0, 360.0)
+    height: float = num(3.0, 0.0, 100.0, lo_open=True)
 
     def _check(self) -> None:
         if min(self.size) <= 0:
@@ -87,22 +47,22 @@ class ObstacleConfig(_Checked):
 
 
 @dataclass(frozen=True)
-class WorldConfig(_Checked):
+class WorldConfig(Checked):
     """Arena ``[-width/2, width/2] x [-depth/2, depth/2]``, walls around it, static obstacles."""
 
-    width: float = _num(20.0, 1.0, 500.0)
-    depth: float = _num(20.0, 1.0, 500.0)
-    ceiling: float = _num(3.0, 0.5, 100.0)
-    dt: float = _num(0.1, 0.005, 1.0)
-    substeps: int = _num(4, 1, 50)
-    wall_thickness: float = _num(0.2, 0.01, 5.0)
+    width: float = num(20.0, 1.0, 500.0)
+    depth: float = num(20.0, 1.0, 500.0)
+    ceiling: float = num(3.0, 0.5, 100.0)
+    dt: float = num(0.1, 0.005, 1.0)
+    substeps: int = num(4, 1, 50)
+    wall_thickness: float = num(0.2, 0.01, 5.0)
     obstacles: tuple[ObstacleConfig, ...] = ()
-    random_obstacles: int = _num(0, 0, 64)
+    random_obstacles: int = num(0, 0, 64)
     random_obstacle_size: tuple[float, float] = (0.5, 2.0)
 
 
 @dataclass(frozen=True)
-class RobotConfig(_Checked):
+class RobotConfig(Checked):
     """Body, drive and actuator limits shared by all robots, and UWB tag offsets (body frame).
 
     ``tags`` empty means ``num_tags`` tags generated on a ring of ``tag_radius`` at heights
@@ -110,21 +70,21 @@ class RobotConfig(_Checked):
     a 3+ tag robot is not coplanar).
     """
 
-    kind: str = _choice("ground", "ground", "aerial")
-    drive: str = _choice("unicycle", "unicycle", "holonomic")
-    radius: float = _num(0.2, 0.02, 2.0)
-    max_speed: float = _num(1.0, 0.0, 20.0, lo_open=True)
-    max_yaw_rate: float = _num(2.0, 0.0, 20.0, lo_open=True)
-    max_accel: float = _num(3.0, 0.0, 100.0, lo_open=True)
-    max_vz: float = _num(0.5, 0.0, 10.0)
-    z_ground: float = _num(0.0, -10.0, 10.0)
-    z_min: float = _num(0.5, 0.0, 100.0)
-    z_max: float = _num(2.5, 0.0, 100.0)
-    num_tags: int = _num(1, 1, MAX_TAGS)
+    kind: str = choice("ground", "ground", "aerial")
+    drive: str = choice("unicycle", "unicycle", "holonomic")
+    radius: float = num(0.2, 0.02, 2.0)
+    max_speed: float = num(1.0, 0.0, 20.0, lo_open=True)
+    max_yaw_rate: float = num(2.0, 0.0, 20.0, lo_open=True)
+    max_accel: float = num(3.0, 0.0, 100.0, lo_open=True)
+    max_vz: float = num(0.5, 0.0, 10.0)
+    z_ground: float = num(0.0, -10.0, 10.0)
+    z_min: float = num(0.5, 0.0, 100.0)
+    z_max: float = num(2.5, 0.0, 100.0)
+    num_tags: int = num(1, 1, MAX_TAGS)
     tags: tuple[Vec3, ...] = ()
-    tag_radius: float = _num(0.15, 0.0, 2.0)
-    tag_z: float = _num(0.1, -2.0, 2.0)
-    tag_dz: float = _num(0.1, -2.0, 2.0)
+    tag_radius: float = num(0.15, 0.0, 2.0)
+    tag_z: float = num(0.1, -2.0, 2.0)
+    tag_dz: float = num(0.1, -2.0, 2.0)
 
     def _check(self) -> None:
         if len(self.tags) > MAX_TAGS:
@@ -149,16 +109,16 @@ class RobotConfig(_Checked):
 
 
 @dataclass(frozen=True)
-class AnchorConfig(_Checked):
+class AnchorConfig(Checked):
     """Fixed UWB anchors. ``perimeter``: ``count`` anchors spaced along the arena border (inset
     by ``inset``) with heights cycling through ``heights``; ``explicit``: the first ``count`` of
     ``positions`` (all of them when ``count`` is -1)."""
 
-    count: int = _num(0, -1, MAX_ANCHORS)
-    layout: str = _choice("perimeter", "perimeter", "explicit")
+    count: int = num(0, -1, MAX_ANCHORS)
+    layout: str = choice("perimeter", "perimeter", "explicit")
     positions: tuple[Vec3, ...] = ()
     heights: tuple[float, ...] = (0.5, 2.0)
-    inset: float = _num(0.5, 0.0, 50.0)
+    inset: float = num(0.5, 0.0, 50.0)
 
     def _check(self) -> None:
         if self.layout == "explicit" and self.count > len(self.positions):
@@ -174,7 +134,7 @@ class AnchorConfig(_Checked):
 
 
 @dataclass(frozen=True)
-class UWBConfig(_Checked):
+class UWBConfig(Checked):
     """Two-way ranging. Range = true distance + per-pair bias (drawn per scene, mean
     ``bias_mean``, spread ``bias_std``) + Ornstein-Uhlenbeck drift (stationary std ``drift_std``,
     time constant ``drift_tau``) + Gaussian noise ``noise_std``; NLOS adds a positive lognormal
@@ -185,73 +145,73 @@ class UWBConfig(_Checked):
     enabled: bool = True
     inter_robot: bool = True
     to_anchors: bool = True
-    rate_hz: float = _num(10.0, 0.0, 1000.0, lo_open=True)
-    max_range: float = _num(30.0, 0.0, 1000.0, lo_open=True)
-    noise_std: float = _num(0.05, 0.0, 10.0)
-    bias_mean: float = _num(0.15, -5.0, 5.0)
-    bias_std: float = _num(0.08, 0.0, 5.0)
-    drift_std: float = _num(0.02, 0.0, 5.0)
-    drift_tau: float = _num(30.0, 0.0, 1e6, lo_open=True)
-    nlos_median: float = _num(0.3, 0.0, 20.0)
-    nlos_log_sigma: float = _num(0.8, 0.0, 5.0)
-    nlos_dropout: float = _num(0.2, 0.0, 1.0)
-    dropout: float = _num(0.02, 0.0, 1.0)
-    outlier_prob: float = _num(0.001, 0.0, 1.0)
-    outlier_max: float = _num(50.0, 0.0, 1e4)
+    rate_hz: float = num(10.0, 0.0, 1000.0, lo_open=True)
+    max_range: float = num(30.0, 0.0, 1000.0, lo_open=True)
+    noise_std: float = num(0.05, 0.0, 10.0)
+    bias_mean: float = num(0.15, -5.0, 5.0)
+    bias_std: float = num(0.08, 0.0, 5.0)
+    drift_std: float = num(0.02, 0.0, 5.0)
+    drift_tau: float = num(30.0, 0.0, 1e6, lo_open=True)
+    nlos_median: float = num(0.3, 0.0, 20.0)
+    nlos_log_sigma: float = num(0.8, 0.0, 5.0)
+    nlos_dropout: float = num(0.2, 0.0, 1.0)
+    dropout: float = num(0.02, 0.0, 1.0)
+    outlier_prob: float = num(0.001, 0.0, 1.0)
+    outlier_max: float = num(50.0, 0.0, 1e4)
 
 
 @dataclass(frozen=True)
-class CameraConfig(_Checked):
+class CameraConfig(Checked):
     """Anonymous detections of other robots: unit bearings in the observer's body frame."""
 
     enabled: bool = True
-    rate_hz: float = _num(10.0, 0.0, 1000.0, lo_open=True)
-    fov_h_deg: float = _num(120.0, 0.0, 360.0, lo_open=True)
-    fov_v_deg: float = _num(90.0, 0.0, 180.0, lo_open=True)
-    max_range: float = _num(8.0, 0.0, 1000.0, lo_open=True)
-    noise_deg: float = _num(0.3, 0.0, 45.0)
-    miss_prob: float = _num(0.05, 0.0, 1.0)
-    clutter_rate: float = _num(0.3, 0.0, 50.0)
-    clutter_elevation_deg: float = _num(10.0, 0.0, 90.0)
-    max_detections: int = _num(8, 1, 64)
+    rate_hz: float = num(10.0, 0.0, 1000.0, lo_open=True)
+    fov_h_deg: float = num(120.0, 0.0, 360.0, lo_open=True)
+    fov_v_deg: float = num(90.0, 0.0, 180.0, lo_open=True)
+    max_range: float = num(8.0, 0.0, 1000.0, lo_open=True)
+    noise_deg: float = num(0.3, 0.0, 45.0)
+    miss_prob: float = num(0.05, 0.0, 1.0)
+    clutter_rate: float = num(0.3, 0.0, 50.0)
+    clutter_elevation_deg: float = num(10.0, 0.0, 90.0)
+    max_detections: int = num(8, 1, 64)
     occlusion: bool = True
-    height: float = _num(0.2, -5.0, 5.0)
+    height: float = num(0.2, -5.0, 5.0)
 
 
 @dataclass(frozen=True)
-class OdometryConfig(_Checked):
+class OdometryConfig(Checked):
     """Body-frame velocity and yaw rate with noise ``std + frac * |value|``."""
 
     enabled: bool = True
-    vel_std: float = _num(0.02, 0.0, 10.0)
-    vel_frac: float = _num(0.03, 0.0, 1.0)
-    yaw_rate_std: float = _num(0.02, 0.0, 10.0)
-    yaw_rate_frac: float = _num(0.03, 0.0, 1.0)
+    vel_std: float = num(0.02, 0.0, 10.0)
+    vel_frac: float = num(0.03, 0.0, 1.0)
+    yaw_rate_std: float = num(0.02, 0.0, 10.0)
+    yaw_rate_frac: float = num(0.03, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
-class TaskConfig(_Checked):
+class TaskConfig(Checked):
     """Task and observation layout; see :mod:`amber_env.tasks` for the reward definitions."""
 
-    name: str = _choice("formation", "formation", "navigation")
-    neighbours: int = _num(4, 0, MAX_ROBOTS - 1)
-    shape: str = _choice("wedge", "wedge", "line", "circle", "grid")
-    spacing: float = _num(1.0, 0.1, 50.0)
-    leader_speed: float = _num(0.3, 0.0, 20.0)
-    leader_turn: float = _num(0.15, 0.0, 20.0)
-    tolerance: float = _num(0.3, 0.0, 50.0, lo_open=True)
-    goal_margin: float = _num(1.0, 0.0, 50.0)
-    collision_penalty: float = _num(0.5, 0.0, 100.0)
-    success_bonus: float = _num(5.0, 0.0, 1000.0)
-    observe_range: float = _num(10.0, 0.0, 1000.0, lo_open=True)
+    name: str = choice("formation", "formation", "navigation")
+    neighbours: int = num(4, 0, MAX_ROBOTS - 1)
+    shape: str = choice("wedge", "wedge", "line", "circle", "grid")
+    spacing: float = num(1.0, 0.1, 50.0)
+    leader_speed: float = num(0.3, 0.0, 20.0)
+    leader_turn: float = num(0.15, 0.0, 20.0)
+    tolerance: float = num(0.3, 0.0, 50.0, lo_open=True)
+    goal_margin: float = num(1.0, 0.0, 50.0)
+    collision_penalty: float = num(0.5, 0.0, 100.0)
+    success_bonus: float = num(5.0, 0.0, 1000.0)
+    observe_range: float = num(10.0, 0.0, 1000.0, lo_open=True)
 
 
 @dataclass(frozen=True)
-class EnvConfig(_Checked):
+class EnvConfig(Checked):
     """A whole scene: number of robots, episode length and one section per component."""
 
-    num_robots: int = _num(4, 1, MAX_ROBOTS)
-    max_steps: int = _num(500, 1, 10**7)
+    num_robots: int = num(4, 1, MAX_ROBOTS)
+    max_steps: int = num(500, 1, 10**7)
     world: WorldConfig = WorldConfig()
     robot: RobotConfig = RobotConfig()
     anchors: AnchorConfig = AnchorConfig()

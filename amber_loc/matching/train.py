@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from amber_env.atomic import atomic_write
+from amber_env.checked import Checked, num
 from amber_loc.nn.matching import CHECKPOINT_VERSION, MatchingConfig, MatchingNetwork
 from amber_loc.train.optim import clipped_step
 
@@ -43,31 +44,26 @@ THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Checked):
     """Pretraining settings (validated)."""
 
-    seed: int = 0
-    steps: int = 1000
-    batch: int = 64
+    seed: int = num(0, 0, integer=True)
+    steps: int = num(1000, 0, integer=True)
+    batch: int = num(64, 0, integer=True)
     lr: float = 1e-3
     weight_decay: float = 5e-4
-    sequences: int = 24
-    val_sequences: int = 4
-    frames: int = 150
-    min_robots: int = 4
-    max_robots: int = 16
-    train_iters: int = 20
-    val_every: int = 50
-    val_batches: int = 6
+    sequences: int = num(24, 0, integer=True)
+    val_sequences: int = num(4, 0, integer=True)
+    frames: int = num(150, 0, integer=True)
+    min_robots: int = num(4, 0, integer=True)
+    max_robots: int = num(16, 0, integer=True)
+    train_iters: int = num(20, 0, integer=True)
+    val_every: int = num(50, 0, integer=True)
+    val_batches: int = num(6, 0, integer=True)
     time_limit_s: float = 1180.0
     cosine: bool = True
 
-    def __post_init__(self) -> None:
-        for f in ("seed", "steps", "batch", "sequences", "val_sequences", "frames",
-                  "min_robots", "max_robots", "train_iters", "val_every", "val_batches"):
-            v = getattr(self, f)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"TrainConfig.{f}={v!r} is not allowed; allowed: int >= 0")
+    def _check(self) -> None:
         if not 2 <= self.min_robots <= self.max_robots <= R_MAX + 1:
             raise ValueError(f"TrainConfig.min_robots/max_robots={self.min_robots}/"
                              f"{self.max_robots} not allowed; allowed: 2 <= min <= max <= 16")

@@ -29,6 +29,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from amber_env.checked import Checked, num
+
 from ..data.sequence import Sequence
 from ..model import AnyAmberModel, sensor_table
 from ..pgo import LMOptions, PosePrior, solve_pgo
@@ -42,7 +44,7 @@ __all__ = ["FinetuneConfig", "finetune", "pose_losses", "rpgo_differentiable",
 
 
 @dataclass(frozen=True)
-class FinetuneConfig:
+class FinetuneConfig(Checked):
     """Fine-tuning hyperparameters (defaults sized for this project's 2-core CPU).
 
     Attributes:
@@ -62,35 +64,20 @@ class FinetuneConfig:
         seed: seeds the minibatch order and the subset.
     """
 
-    range_steps: int = 200
-    range_lr: float = 1e-3
-    rounds: int = 2
-    epochs: int = 4
-    batch_problems: int = 16
-    lr: float = 1e-3
-    weight_decay: float = 5e-4
-    rpgo_iterations: int = 3
-    w_ml: float = 0.1
-    logdet: float = 0.04
-    max_problems: int = 240
-    max_prior_error: float = 1.5
-    matcher_steps: int = 100
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("range_steps", "rounds", "epochs", "batch_problems", "rpgo_iterations",
-                     "max_problems", "matcher_steps", "seed"):
-            v = getattr(self, name)
-            low = 0 if name in ("range_steps", "rounds", "epochs", "matcher_steps",
-                                "seed") else 1
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"FinetuneConfig.{name}={v!r} must be an int >= {low}")
-        for name in ("range_lr", "lr", "w_ml", "logdet", "max_prior_error"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and 0 < v < math.inf):
-                raise ValueError(f"FinetuneConfig.{name}={v!r} must be a positive number")
-        if not (isinstance(self.weight_decay, int | float) and self.weight_decay >= 0):
-            raise ValueError(f"FinetuneConfig.weight_decay={self.weight_decay!r} must be >= 0")
+    range_steps: int = num(200, 0, integer=True)
+    range_lr: float = num(1e-3, 0.0, lo_open=True, finite=True)
+    rounds: int = num(2, 0, integer=True)
+    epochs: int = num(4, 0, integer=True)
+    batch_problems: int = num(16, 1, integer=True)
+    lr: float = num(1e-3, 0.0, lo_open=True, finite=True)
+    weight_decay: float = num(5e-4, 0.0)
+    rpgo_iterations: int = num(3, 1, integer=True)
+    w_ml: float = num(0.1, 0.0, lo_open=True, finite=True)
+    logdet: float = num(0.04, 0.0, lo_open=True, finite=True)
+    max_problems: int = num(240, 1, integer=True)
+    max_prior_error: float = num(1.5, 0.0, lo_open=True, finite=True)
+    matcher_steps: int = num(100, 0, integer=True)
+    seed: int = num(0, 0, integer=True)
 
 
 def _truth_poses(seq: Sequence, t: int) -> np.ndarray:

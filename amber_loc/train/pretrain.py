@@ -38,6 +38,7 @@ import torch
 from tqdm import tqdm
 
 from amber_env.atomic import atomic_write
+from amber_env.checked import Checked, num
 from amber_loc.data.corpus import read_manifest
 from amber_loc.nn.egat import EGATConfig, HeteroEGAT
 from amber_loc.nn.range_filter import RangeFilter, RangeFilterConfig
@@ -54,7 +55,7 @@ PHASES = ("range", "egat")
 
 
 @dataclass(frozen=True)
-class PretrainConfig:
+class PretrainConfig(Checked):
     """What and how long to pretrain (defaults: the shipped checkpoint).
 
     Attributes:
@@ -68,42 +69,29 @@ class PretrainConfig:
         prior_noise: the EGAT training prior mix.
     """
 
-    range_minutes: float = 7.0
-    egat_minutes: float = 18.0
-    range_chunks: int = 1000
-    egat_chunks: int = 1000
-    range_steps: int = 25
-    egat_steps: int = 50
-    range_window: int = 64
-    range_stride: int = 32
-    range_batch: int = 512
-    egat_stride: int = 5
-    egat_robot_refs: int = 1
-    egat_max_ranges: int = 256
-    egat_batch: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 5e-4
-    val_fraction: float = 0.1
+    range_minutes: float = num(7.0, 0.0)
+    egat_minutes: float = num(18.0, 0.0)
+    range_chunks: int = num(1000, 0, integer=True)
+    egat_chunks: int = num(1000, 0, integer=True)
+    range_steps: int = num(25, 0, integer=True)
+    egat_steps: int = num(50, 0, integer=True)
+    range_window: int = num(64, 0, integer=True)
+    range_stride: int = num(32, 0, integer=True)
+    range_batch: int = num(512, 0, integer=True)
+    egat_stride: int = num(5, 0, integer=True)
+    egat_robot_refs: int = num(1, 0, integer=True)
+    egat_max_ranges: int = num(256, 0, integer=True)
+    egat_batch: int = num(64, 0, integer=True)
+    lr: float = num(1e-3, 0.0, lo_open=True)
+    weight_decay: float = num(5e-4, 0.0)
+    val_fraction: float = num(0.1, 0.0, 1.0, lo_open=True)
     range_filter: RangeFilterConfig = field(default_factory=RangeFilterConfig)
     egat: EGATConfig = field(default_factory=lambda: EGATConfig(hidden=32, heads=2, layers=3))
     prior_noise: PriorNoise = field(default_factory=PriorNoise)
 
-    def __post_init__(self) -> None:
-        for name in ("range_minutes", "egat_minutes"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and v >= 0):
-                raise ValueError(f"PretrainConfig.{name}={v!r} must be a number >= 0")
-        for name in ("range_chunks", "egat_chunks", "range_steps", "egat_steps",
-                     "range_window", "range_stride", "range_batch", "egat_stride",
-                     "egat_robot_refs", "egat_max_ranges", "egat_batch"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"PretrainConfig.{name}={v!r} must be an integer >= 0")
-        if not 0.0 < self.val_fraction < 1.0:
+    def _check(self) -> None:
+        if self.val_fraction == 1.0:
             raise ValueError(f"PretrainConfig.val_fraction={self.val_fraction!r}; allowed (0, 1)")
-        if not self.lr > 0 or not self.weight_decay >= 0:
-            raise ValueError(f"PretrainConfig needs lr > 0, weight_decay >= 0; got {self.lr!r}, "
-                             f"{self.weight_decay!r}")
 
 
 def split_shards(manifest: dict[str, Any], val_fraction: float) -> tuple[list[int], list[int]]:

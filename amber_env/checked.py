@@ -1,0 +1,66 @@
+"""Validated frozen dataclasses: allowed ranges and choices declared on the fields.
+
+``num(default, lo, hi, lo_open=..., integer=..., finite=...)`` and ``choice(default, *choices)``
+declare a field's allowed values in its metadata; a dataclass deriving from :class:`Checked`
+checks every such field after ``__init__`` (``ValueError`` naming ``Class.field=value`` and what
+is allowed) and then calls its own ``_check`` for cross-field rules. Every configuration
+dataclass of the project uses this one mechanism (``amber_env.config`` and the training configs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import field
+from typing import Any
+
+__all__ = ["num", "choice", "Checked", "check_field"]
+
+
+def num(default: float, lo: float | None = None, hi: float | None = None, *,
+        lo_open: bool = False, integer: bool = False, finite: bool = False) -> Any:
+    """A numeric field with an inclusive (or left-open) allowed range; ``integer``: ints only
+    (no bools); ``finite``: no infinity (otherwise ``inf`` passes a range without ``hi``)."""
+    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open,
+                                            "integer": integer, "finite": finite})
+
+
+def choice(default: str, *choices: str) -> Any:
+    """A string field that must be one of ``choices``."""
+    return field(default=default, metadata={"choices": choices})
+
+
+class Checked:
+    """Validates numeric ranges and string choices declared in field metadata."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            check_field(type(self).__name__, f, getattr(self, f.name))
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field checks of a section; overridden where needed."""
+
+
+def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
+    """Raise ``ValueError`` when ``value`` breaks the rules in ``f``'s metadata."""
+    meta = f.metadata
+    if "choices" in meta and value not in meta["choices"]:
+        raise ValueError(f"{owner}.{f.name}={value!r} is not allowed; choose one of "
+                         f"{list(meta['choices'])}")
+    if "lo" not in meta:
+        return
+    kind = int if meta.get("integer") else (int, float)
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise ValueError(f"{owner}.{f.name}={value!r} must be "
+                         f"{'an integer' if meta.get('integer') else 'a number'}")
+    lo, hi = meta["lo"], meta["hi"]
+    bad = not math.isfinite(value) and (value != math.inf or meta.get("finite", False))
+    bad |= lo is not None and (value <= lo if meta["lo_open"] else value < lo)
+    bad |= hi is not None and value > hi
+    if bad:
+        left = "(" if meta["lo_open"] else "["
+        right = "inf)" if hi is None and meta.get("finite") else \
+            f"{hi if hi is not None else 'inf'}]"
+        raise ValueError(f"{owner}.{f.name}={value!r} is out of range; allowed {left}"
+                         f"{lo if lo is not None else '-inf'}, {right}")
