@@ -124,15 +124,16 @@ ABLATIONS: dict[str, dict[str, bool]] = {  # paper Table III rows
 }
 
 
-def keep_unobservable(prob: Problem, pose: np.ndarray, var: np.ndarray,
-                      floor: float) -> tuple[np.ndarray, np.ndarray]:
+def keep_unobservable(prob: Problem, pose: np.ndarray, var: np.ndarray, floor: float,
+                      enabled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The RPGO prior from EGAT's poses (B, 4) and variances (B, 4): a diagonal covariance
     (variances at least ``floor``), except on coordinates this frame cannot observe
     (``prob.observable`` False, e.g. the yaw of a single-tag robot that sees no one), which keep
     the input prior and its variance: EGAT's confident guess there would override what
     odometry and earlier frames know (``examples/loop_headings.py``: in the anchored lab,
-    headings more than 30 deg off in 32 % of robot-frames without this, 14 % with it)."""
-    obs = prob.observable.astype(bool)
+    headings more than 30 deg off in 32 % of robot-frames without this, 14 % with it).
+    ``enabled=False`` takes EGAT's output on every coordinate."""
+    obs = prob.observable.astype(bool) if enabled else np.ones(pose.shape, bool)
     var_in = np.diagonal(prob.prior_cov, axis1=1, axis2=2)
     cov = np.zeros((pose.shape[0], 4, 4))
     idx = np.arange(4)
@@ -219,9 +220,8 @@ class AnyAmberTracker(PGOTracker):
             if not (np.isfinite(p).all() and np.isfinite(s).all()) or prob.range_i.size == 0:
                 out.append(prob)  # no range: nothing fixes the scale EGAT corrects against
                 continue
-            obs = prob.observable if self.aopt.egat_observed_only else np.ones_like(p)
-            prior, cov = keep_unobservable(replace(prob, observable=obs), p, s,
-                                           self.aopt.egat_var_floor)
+            prior, cov = keep_unobservable(prob, p, s, self.aopt.egat_var_floor,
+                                           self.aopt.egat_observed_only)
             out.append(replace(prob, prior=prior, prior_cov=cov))
         return out
 
