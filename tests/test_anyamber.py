@@ -169,7 +169,7 @@ def test_tiny_finetune_lowers_rmse(torch_one_thread):
     m = AnyAmberModel()
     with torch.no_grad():  # a deliberately bad start: EGAT moves every robot by ~0.6 m
         m.egat.base_delta[-1].bias.copy_(torch.tensor([0.5, -0.4, 0.0, 0.1]))
-    opts = AnyAmberOptions(gru=False, rpgo=False)
+    opts = AnyAmberOptions(gru=False, rpgo=False, egat_gate=None)  # EGAT itself, ungated
     before = frame_errors(run_tracker(AnyAmberTracker(m, opts), test), test).rmse
     cfg = FinetuneConfig(range_steps=0, rounds=1, epochs=12, batch_problems=8, lr=1e-2)
     info = finetune(m, train, opts, cfg, log=lambda s: None)
@@ -203,7 +203,7 @@ def test_online_finetune_through_the_wrapper(torch_one_thread):
     m = AnyAmberModel()
     with torch.no_grad():  # a bad start that fine-tuning can fix
         m.egat.base_delta[-1].bias.copy_(torch.tensor([0.5, -0.4, 0.0, 0.0]))
-    tr = AnyAmberTracker(m, AnyAmberOptions(gru=False, rpgo=False))
+    tr = AnyAmberTracker(m, AnyAmberOptions(gru=False, rpgo=False, egat_gate=None))
     env = LocalizationWrapper(swarm_v0.parallel_env("open_field", num_robots=3, num_anchors=4,
                                                     tags_per_robot=1, max_steps=80),
                               tracker=tr, finetune_every=10, buffer_size=40)
@@ -260,3 +260,26 @@ def test_egat_output_is_taken_only_on_observable_coordinates(anchored):
     np.testing.assert_allclose(var_out[obs], 1e-3)
     np.testing.assert_allclose(var_out[~obs], np.diagonal(prob.prior_cov, axis1=1,
                                                           axis2=2)[~obs])
+
+
+def test_egat_gate_keeps_the_input_of_robots_corrected_beyond_the_gate(anchored):
+    """``gate``: a robot whose EGAT correction exceeds gate x its input sigma on an observed
+    coordinate keeps its whole input pose and variance; robots within the gate take EGAT's."""
+    from amber_loc.problem import REF_MAP, build_problem
+    from amber_loc.trackers.anyamber import keep_unobservable
+    frame, truth = anchored.frame(5), anchored.truth(5)
+    prior = np.column_stack([truth.position, truth.yaw])
+    cov = np.tile(np.diag([0.04, 0.04, 0.04, 0.3]), (prior.shape[0], 1, 1))
+    prob = build_problem(frame, ref=REF_MAP, association=None, prior=prior, prior_cov=cov)
+    pose = prob.prior.copy()
+    pose[:, 0] += 0.1  # half a sigma (0.2 m)
+    pose[0, 1] += 0.5  # 2.5 sigma on robot 0
+    var = np.full_like(pose, 1e-6)
+    new, new_cov = keep_unobservable(prob, pose, var, floor=1e-3, gate=1.0)
+    np.testing.assert_allclose(new[0], prob.prior[0])
+    np.testing.assert_allclose(np.diag(new_cov[0]), np.diag(prob.prior_cov[0]))
+    np.testing.assert_allclose(new[1:, 0], pose[1:, 0])
+    ungated, _ = keep_unobservable(prob, pose, var, floor=1e-3, gate=None)
+    np.testing.assert_allclose(ungated[0, :2], pose[0, :2])
+    with pytest.raises(ValueError, match="egat_gate"):
+        AnyAmberOptions(egat_gate=0.0)

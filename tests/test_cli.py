@@ -4,6 +4,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 from PIL import Image
 
 from amber.cli import main as cli_main
@@ -54,6 +55,13 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     _load("scripted_formation").main(robots=3, steps=5, out=str(tmp_path / "f.gif"))
     rows = _load("loop_headings").main(episodes=1, steps=5, methods="pgo")
     assert 0.0 <= rows["pgo"]["yaw_over_30deg"] <= 1.0
+    out = tmp_path / "extra.json"
+    rows = _load("extra_trajectories").main(scenes="square", count=2, frames=6,
+                                            variants="pgo;pgo:revote_margin=null",
+                                            json_path=str(out))
+    assert [r["variant"] for r in rows] == ["pgo", "pgo:revote_margin=null"]
+    assert all(len(r["rmse_m"]) == 2 and np.isfinite(r["mean_rmse_m"]) for r in rows)
+    assert json.loads(out.read_text())["results"][0]["scene"] == "square"
     for n in names:
         assert hasattr(_load(n), "main"), n
 

@@ -59,6 +59,11 @@ class AnyAmberOptions:
         egat_var_floor: lower bound (m^2, rad^2) on EGAT's variances in the RPGO prior.
         egat_observed_only: take EGAT's output only on coordinates the frame observes
             (:func:`keep_unobservable`); ``False`` takes all of it (the paper's pipeline).
+        egat_gate: a robot whose EGAT correction exceeds ``egat_gate`` CPGO sigmas on some
+            coordinate keeps the CPGO pose and covariance as its RPGO prior; ``None`` (default,
+            the paper's pipeline): no gate. Measured in the README: 1.0 helps EGATs tuned on
+            one trajectory (Table II mean 1.042 m vs 1.188) but blocks what more tuning
+            data buys (Fig. 2: 5 trajectories 0.59 m with it, 0.21 without) and RCV.
         egat_range_sigma: range sigma (m) written into EGAT's graph (it was pretrained with the
             fixed 0.1 m of raw ranges; the GRU's own sigmas would be out of its training
             distribution); ``None`` passes the GRU's sigmas through.
@@ -81,6 +86,7 @@ class AnyAmberOptions:
     range_mode: str = "filtered"
     raw_gate: float = 3.0
     egat_observed_only: bool = True
+    egat_gate: float | None = None
     pgo: PGOOptions = field(default_factory=PGOOptions)
 
     def __post_init__(self) -> None:
@@ -104,6 +110,10 @@ class AnyAmberOptions:
         if self.range_mode not in ("filtered", "raw"):
             raise ValueError(f"AnyAmberOptions.range_mode={self.range_mode!r}; allowed "
                              "'filtered' (the GRU's ranges), 'raw' (raw ranges vetted by it)")
+        g = self.egat_gate
+        if g is not None and not (isinstance(g, int | float) and not isinstance(g, bool)
+                                  and 0 < g < float("inf")):
+            raise ValueError(f"AnyAmberOptions.egat_gate={g!r}; allowed None or a number > 0")
         if not (isinstance(self.raw_gate, int | float) and self.raw_gate > 0):
             raise ValueError(f"AnyAmberOptions.raw_gate={self.raw_gate!r} must be > 0")
         if not isinstance(self.pgo, PGOOptions):
@@ -125,16 +135,23 @@ ABLATIONS: dict[str, dict[str, bool]] = {  # paper Table III rows
 
 
 def keep_unobservable(prob: Problem, pose: np.ndarray, var: np.ndarray, floor: float,
-                      enabled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                      enabled: bool = True, gate: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """The RPGO prior from EGAT's poses (B, 4) and variances (B, 4): a diagonal covariance
     (variances at least ``floor``), except on coordinates this frame cannot observe
     (``prob.observable`` False, e.g. the yaw of a single-tag robot that sees no one), which keep
     the input prior and its variance: EGAT's confident guess there would override what
     odometry and earlier frames know (``examples/loop_headings.py``: in the anchored lab,
     headings more than 30 deg off in 32 % of robot-frames without this, 14 % with it).
-    ``enabled=False`` takes EGAT's output on every coordinate."""
+    ``enabled=False`` takes EGAT's output on every coordinate. With ``gate``, a robot whose
+    correction exceeds ``gate`` input sigmas on some coordinate keeps its input entirely."""
     obs = prob.observable.astype(bool) if enabled else np.ones(pose.shape, bool)
     var_in = np.diagonal(prob.prior_cov, axis1=1, axis2=2)
+    if gate is not None:
+        d = pose - prob.prior
+        d[:, 3] = np.angle(np.exp(1j * d[:, 3]))
+        far = (np.abs(d) > gate * np.sqrt(np.maximum(var_in, 1e-12))) & obs
+        obs = obs & ~far.any(1, keepdims=True)
     cov = np.zeros((pose.shape[0], 4, 4))
     idx = np.arange(4)
     cov[:, idx, idx] = np.where(obs, np.maximum(var, floor), var_in)
@@ -221,7 +238,7 @@ class AnyAmberTracker(PGOTracker):
                 out.append(prob)  # no range: nothing fixes the scale EGAT corrects against
                 continue
             prior, cov = keep_unobservable(prob, p, s, self.aopt.egat_var_floor,
-                                           self.aopt.egat_observed_only)
+                                           self.aopt.egat_observed_only, self.aopt.egat_gate)
             out.append(replace(prob, prior=prior, prior_cov=cov))
         return out
 

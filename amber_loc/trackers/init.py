@@ -21,7 +21,8 @@ from ..problem import REF_MAP, to_reference
 from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
 
 __all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "pair_ranges",
-           "resolve_rotation", "bearing_matches", "vote_yaws"]
+           "resolve_rotation", "bearing_matches", "vote_yaws", "yaw_vote",
+           "explained_counts"]
 
 
 def locate_robots(frame: MeasurementFrame, robots, rng: np.random.Generator,
@@ -270,22 +271,46 @@ def vote_yaws(poses: np.ndarray, frame: MeasurementFrame, robots: np.ndarray,
     robot wins, if it explains at least two (or the only other robot). Others keep their yaw.
     """
     out = poses.copy()
-    b = frame.bearings
     n = poses.shape[0]
     for j in robots:
-        az = np.arctan2(b.vectors[j, :, 1], b.vectors[j, :, 0])[b.valid[j]]
-        if az.size == 0:
-            continue
-        d = np.delete(poses[:, :2] - poses[j, :2], j, axis=0)
-        world = np.arctan2(d[:, 1], d[:, 0])  # (N-1,)
-        cand = (world[None, :] - az[:, None]).ravel()
-        err = np.angle(np.exp(1j * (az[None, :, None] + cand[:, None, None]
-                                    - world[None, None, :])))  # (C, D, N-1)
-        score = (np.abs(err).min(2) < tol).sum(1)
-        k = int(score.argmax())
-        if score[k] >= 2 or (n == 2 and score[k] >= 1):
-            out[j, 3] = np.angle(np.exp(1j * cand[k]))
+        yaw, best, _ = yaw_vote(poses, frame, int(j), tol)
+        if best >= 2 or (n == 2 and best >= 1):
+            out[j, 3] = yaw
     return out
+
+
+def yaw_vote(poses: np.ndarray, frame: MeasurementFrame, j: int,
+             tol: float = np.radians(3.0)) -> tuple[float, int, int]:
+    """Robot ``j``'s best heading proposal (see :func:`vote_yaws`), the number of its
+    detections it explains, and the number its current heading explains."""
+    b = frame.bearings
+    az = np.arctan2(b.vectors[j, :, 1], b.vectors[j, :, 0])[b.valid[j]]
+    if az.size == 0:
+        return float(poses[j, 3]), 0, 0
+    d = np.delete(poses[:, :2] - poses[j, :2], j, axis=0)
+    world = np.arctan2(d[:, 1], d[:, 0])  # (N-1,)
+    cand = np.concatenate([(world[None, :] - az[:, None]).ravel(), [poses[j, 3]]])
+    err = np.angle(np.exp(1j * (az[None, :, None] + cand[:, None, None]
+                                - world[None, None, :])))  # (C, D, N-1)
+    score = (np.abs(err).min(2) < tol).sum(1)
+    k = int(score[:-1].argmax())
+    return float(np.angle(np.exp(1j * cand[k]))), int(score[k]), int(score[-1])
+
+
+def explained_counts(poses: np.ndarray, frame: MeasurementFrame,
+                     tol: float = np.radians(3.0)) -> np.ndarray:
+    """(N,) per observer, its detections within ``tol`` in azimuth of some other robot at its
+    current heading (what :func:`yaw_vote` returns as the current count), all at once."""
+    b = frame.bearings
+    n = poses.shape[0]
+    az = np.arctan2(b.vectors[..., 1], b.vectors[..., 0])  # (N, K)
+    d = poses[None, :, :2] - poses[:, None, :2]
+    world = np.arctan2(d[..., 1], d[..., 0])  # (obs, tgt)
+    err = np.abs(np.angle(np.exp(1j * (az[:, :, None] + poses[:, 3, None, None]
+                                       - world[:, None, :]))))
+    err[:, :, np.arange(n)] = np.where(np.eye(n, dtype=bool)[:, None, :], np.inf,
+                                       err[:, :, np.arange(n)])
+    return ((err.min(2) < tol) & b.valid).sum(1)
 
 
 def propagate(poses: np.ndarray, cov: np.ndarray, frame: MeasurementFrame, dt: float,

@@ -24,6 +24,12 @@ solved in ONE batched Levenberg-Marquardt call):
    fix cannot gate out the truth for good); robot-frame views whose tags all lie on the body
    x-axis are flipped to their mirror image when the bearings clearly prefer it
    (``mirror_check``, :func:`~.init.resolve_mirror`);
+   single-tag robot-frame views only (ranges say nothing about rotations and headings there):
+   a robot whose own detections a different heading explains at least ``revote_margin`` (2)
+   better gets that heading (:meth:`PGOTracker._vote_uncertain_yaws`), and a view that explains
+   clearly fewer of the frame's detections than the best view restarts from the best view
+   re-expressed in its own frame (``view_consensus``, :meth:`PGOTracker._share_views`); both
+   measured on lab-los / lab-nlos over three extra trajectories each (README);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
    whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
 """
@@ -50,10 +56,11 @@ from ..pgo import (
     RobustLoss,
     solve_pgo,
 )
-from ..problem import REF_MAP, ProblemBatch, batch_problems, build_problem
+from ..problem import REF_MAP, ProblemBatch, batch_problems, build_problem, to_reference
 from .base import UNKNOWN_VAR, Estimate, sanitize
 from .heading import MotionHeadingCheck
 from .init import (
+    explained_counts,
     init_map_poses,
     init_relative_poses,
     locate_robots,
@@ -61,11 +68,11 @@ from .init import (
     propagate,
     resolve_mirror,
     resolve_rotation,
-    vote_yaws,
+    yaw_vote,
 )
 
 __all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread",
-           "solve_problems"]
+           "solve_problems", "view_in_frame"]
 
 
 @contextmanager
@@ -104,6 +111,8 @@ class PGOOptions:
     gate_frames: str = "map"
     lost_frames: int = 3
     heading_check: bool = True
+    view_consensus: bool = True
+    revote_margin: int | None = 2
 
     def __post_init__(self) -> None:
         if self.method not in ("lm", "gauss_newton"):
@@ -130,6 +139,9 @@ class PGOOptions:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"PGOOptions.{name}={v!r} must be an int >= 1")
+        m = self.revote_margin
+        if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m < 1):
+            raise ValueError(f"PGOOptions.revote_margin={m!r}; allowed None or an int >= 1")
 
 
 def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
@@ -158,6 +170,34 @@ def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
     ok = mutual & (cos[obs, det, tgt] >= cos_threshold)
     out[obs[ok], det[ok]] = tgt[ok]
     return out
+
+
+CONSENSUS_COS = 0.99
+"""Cosine within which a detection counts as explained for :meth:`PGOTracker._share_views`."""
+CONSENSUS_MIN_OWN = 2
+"""Detections of a view's own reference that the best view must match before the view is
+taken from it (:meth:`PGOTracker._share_views`)."""
+CONSENSUS_EMA = 0.2
+"""Weight of the newest solve in a view's running mean cost (:meth:`PGOTracker._share_views`)."""
+
+
+def view_in_frame(poses: np.ndarray, cov: np.ndarray, ref: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """A robot-frame view's poses (N, 4) and covariances (N, 4, 4) re-expressed in robot
+    ``ref``'s frame (``ref`` at the origin): position blocks rotated, the new reference's own
+    position variance added to every other robot (the uncertainty of the new origin)."""
+    out = to_reference(poses, poses[ref])
+    out[ref] = 0.0
+    c, s = np.cos(poses[ref, 3]), np.sin(poses[ref, 3])
+    rot = np.eye(4)
+    rot[:2, :2] = [[c, s], [-s, c]]
+    new = rot @ cov @ rot.T
+    extra = np.zeros((4, 4))
+    extra[:3, :3] = (rot @ cov[ref] @ rot.T)[:3, :3]
+    extra[3, 3] = cov[ref, 3, 3]
+    new = new + extra
+    new[ref] = 1e-9 * np.eye(4)
+    return out, new
 
 
 def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64,
@@ -215,6 +255,7 @@ class PGOTracker:
         self._rng = np.random.default_rng(self.seed)
         self._matchers: dict[int, object] = {}  # per view, for matcher-method associations
         self._lost = np.zeros((0, 0), np.int64)  # per view and robot: frames gated out in a row
+        self._cost_ema = np.zeros(0)  # per view: running mean of the solve cost
         self._headings: dict[int, MotionHeadingCheck] = {}  # per map-frame view
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
@@ -243,6 +284,7 @@ class PGOTracker:
             self.alive = np.zeros(refs.size, bool)
             self._lost = np.zeros((refs.size, n), np.int64)
             self._headings = {}
+            self._cost_ema = np.zeros(refs.size)
         dt = 0.0 if self.t_prev is None else frame.time - self.t_prev
         self.t_prev = frame.time
         if dt > self.opt.reinit_gap or dt < 0:
@@ -250,7 +292,43 @@ class PGOTracker:
         self._check_headings(frame, dt)
         self._predict(frame, dt)
         self._recover_lost(frame)
+        self._share_views(frame)
         return refs
+
+    def _share_views(self, frame: MeasurementFrame) -> None:
+        """Robot-frame views with ``view_consensus``: a view whose prior explains clearly
+        fewer of the frame's detections one-to-one (mutual nearest, cos >= ``CONSENSUS_COS``,
+        all observers) than the best view, while its solves fit worse (running mean of the
+        whitened cost), takes the best view's estimate re-expressed in its own reference's
+        frame (:func:`view_in_frame`). Every view sees the same ranges and detections, so the
+        counts compare; a view stuck in a wrong rotation, mirror image or set of headings
+        (which no range and no local solve can undo) is restarted from one that is not.
+        Switch rule: at least ``2 +`` and ``1.25 x`` the view's own count, and at least
+        ``CONSENSUS_MIN_OWN`` of the view's own reference's detections matched in the best
+        view (its heading there turns the whole re-expressed view).
+
+        Single-tag layouts only: there the ranges leave each view's rotation about its
+        reference and every heading free, so a view that lost them never gets them back from
+        its own solves. With several tags per robot the tag geometry pins headings locally,
+        and re-expressing views through another view's heading (in sim-spiral often wrong
+        while still explaining the detections) made PGO worse there (2.68 -> 4.8 m)."""
+        if not self.opt.view_consensus or self.refs.size < 2 or REF_MAP in self.refs \
+                or not self._single_tag(frame):
+            return
+        if not self.alive.all() or not frame.bearings.valid.any():
+            return
+        assoc = [associate_nearest(frame, self.poses[v], CONSENSUS_COS) >= 0
+                 for v in range(self.refs.size)]
+        score = np.array([a.sum() for a in assoc])
+        best = int(score.argmax())
+        worse = (score[best] >= score + 2) & (score[best] >= 1.25 * score)
+        worse &= self._cost_ema > self._cost_ema[best]
+        for v in np.flatnonzero(worse):
+            ref = int(self.refs[v])
+            if assoc[best][ref].sum() < CONSENSUS_MIN_OWN:
+                continue
+            self.poses[v], self.cov[v] = view_in_frame(self.poses[best], self.cov[best], ref)
+            self._cost_ema[v] = self._cost_ema[best]
 
     def _check_headings(self, frame: MeasurementFrame, dt: float) -> None:
         """Map-frame views with ``heading_check``: headings that disagree with the direction
@@ -385,16 +463,38 @@ class PGOTracker:
             self.cov[v] = flip @ self.cov[v] @ flip
 
     def _vote_uncertain_yaws(self, frame: MeasurementFrame, v: int, ref: int) -> None:
-        """Headings still unknown (variance above 0.25 rad^2) from the robots' own bearings."""
-        unsure = np.nonzero(self.cov[v][:, 3, 3] > 0.25)[0]
-        unsure = unsure[unsure != ref]
-        if unsure.size:
-            voted = vote_yaws(self.poses[v], frame, unsure)
-            changed = unsure[voted[unsure, 3] != self.poses[v][unsure, 3]]
-            self.poses[v][changed, 3] = voted[changed, 3]
-            self.cov[v][changed, 3, :] = 0.0  # a fresh heading: uncorrelated, 0.3 rad
-            self.cov[v][changed, :, 3] = 0.0
-            self.cov[v][changed, 3, 3] = 0.1
+        """Headings from the robots' own bearings (:func:`~.init.yaw_vote`): those still
+        unknown (variance above 0.25 rad^2) take the best proposal explaining at least two
+        detections; with ``revote_margin``, a known heading is replaced when a proposal
+        explains at least ``revote_margin`` more of the robot's detections than it does
+        (a confident but wrong heading never matches its detections again, so nothing else
+        would correct it). The re-vote runs in single-tag robot-frame views only (map-frame
+        views have the motion check, ``heading_check``), where headings rest
+        on bearings alone; with several tags the tag ranges fix headings, and re-voting them
+        from anonymous detections made PGO worse on sim-spiral (4.48 -> 5.15 m, three
+        extra trajectories)."""
+        n = frame.layout.num_robots
+        margin = self.opt.revote_margin
+        seen = frame.bearings.valid.sum(1)
+        unsure_all = self.cov[v][:, 3, 3] > 0.25
+        todo = unsure_all & (seen > 0)
+        if margin is not None and ref != REF_MAP and self._single_tag(frame):
+            # only a robot with at least ``margin`` unexplained detections can switch
+            todo |= seen - explained_counts(self.poses[v], frame) >= margin
+        for j in np.flatnonzero(todo):
+            if j == ref:
+                continue
+            unsure = bool(unsure_all[j])
+            yaw, best, now = yaw_vote(self.poses[v], frame, int(j))
+            if unsure:
+                ok = best >= 2 or (n == 2 and best >= 1)
+            else:
+                ok = margin is not None and best >= max(2, now + margin)
+            if ok and yaw != self.poses[v][j, 3]:
+                self.poses[v][j, 3] = yaw
+                self.cov[v][j, 3, :] = 0.0  # a fresh heading: uncorrelated, 0.3 rad
+                self.cov[v][j, :, 3] = 0.0
+                self.cov[v][j, 3, 3] = 0.1
 
     def _initialize(self, frame: MeasurementFrame, v: int, ref: int) -> None:
         s_pos, s_yaw = self.opt.init_sigma
@@ -451,6 +551,7 @@ class PGOTracker:
             if not ok:
                 self.alive[v] = False
                 continue
+            self._cost_ema[v] += CONSENSUS_EMA * (float(mean_cost[v]) - self._cost_ema[v])
             self.poses[v][prob.base_robots] = x[v, :nb]
             c = cov[v, :nb]
             good = np.isfinite(c).all((-1, -2))

@@ -1,0 +1,76 @@
+"""Tracker variants on extra trajectories of the test scenes (seeds other than the test split).
+
+One test trajectory per scene is a small sample: on the single-tag lab scenes a tracker's
+error swings by metres with the first frames' orientation guess. This records ``trajectories``
+more trajectories of each scene (seed = the test split's seed + 1000 k, k = 1, 2, ...) and
+runs every tracker variant on each, with the range bias calibrated on the scene's fine-tuning
+trajectory as in ``amber eval``. Variants are tracker specs as in ``amber evaluate``
+(``name:key=value:...``; ``{scene}`` in a value is replaced by the scene name), e.g.::
+
+    python examples/extra_trajectories.py --scenes lab-los,lab-nlos --trajectories 3 \\
+        --variants "pgo;pgo:view_consensus=false:revote_margin=null;\\
+anyamber:path=out/finetuned/{scene}-anyamber.pt"
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def trajectories(scene: str, count: int, frames: int) -> list[Any]:
+    """``count`` extra trajectories of ``scene`` (test seed + 1000 k)."""
+    from amber_loc.data.scenes import load_scene, rollout
+    sc = load_scene(scene)
+    seed = sc.split("test").seed
+    return [rollout(sc, seed + 1000 * k, frames, name=f"{scene}/extra{k}").sequence
+            for k in range(1, count + 1)]
+
+
+def make(spec: str, scene: str, bias: float) -> Any:
+    """A tracker from a spec, with the calibrated ``bias`` unless the spec sets one."""
+    from agents.evaluate import parse_tracker
+    from amber_loc.wrappers import get_tracker
+    name, kw = parse_tracker(spec)
+    kw = {k: v.replace("{scene}", scene) if isinstance(v, str) else v for k, v in kw.items()}
+    if name in ("pgo", "ekf", "anyamber"):
+        kw.setdefault("bias", bias)
+    return get_tracker(name, **kw)
+
+
+def main(scenes: str = "lab-los,lab-nlos", count: int = 3, frames: int = 250,
+         variants: str = "pgo;pgo:view_consensus=false:revote_margin=null",
+         json_path: str | None = None) -> list[dict[str, Any]]:
+    from amber_loc.evaluate import frame_errors, run_tracker
+    from amber_loc.suite import calibrate, scene_case
+    torch.set_num_threads(1)
+    rows = []
+    for scene in [s.strip() for s in scenes.split(",") if s.strip()]:
+        seqs = trajectories(scene, count, frames)
+        bias = calibrate(scene_case(scene, 1).finetune).bias
+        for spec in [v.strip() for v in variants.split(";") if v.strip()]:
+            rmse = [frame_errors(run_tracker(make(spec, scene, bias), s), s).rmse for s in seqs]
+            rows.append({"scene": scene, "variant": spec, "rmse_m": rmse,
+                         "mean_rmse_m": float(np.mean(rmse)), "frames": frames})
+            print(f"{scene:10s} {spec:60s} mean {np.mean(rmse):.3f} m  "
+                  + " ".join(f"{r:.3f}" for r in rmse), flush=True)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps({"results": rows}, indent=2) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", default="lab-los,lab-nlos")
+    ap.add_argument("--trajectories", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=250)
+    ap.add_argument("--variants", default="pgo;pgo:view_consensus=false:revote_margin=null")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    main(a.scenes, a.trajectories, a.frames, a.variants, a.json)

@@ -1,0 +1,130 @@
+"""Single-tag robot-frame views: heading re-votes, view consensus and re-expressing a view."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from amber_loc.problem import to_reference
+from amber_loc.trackers import PGOOptions, PGOTracker
+from amber_loc.trackers.init import explained_counts, yaw_vote
+from amber_loc.trackers.pgo import view_in_frame
+
+from helpers_sim import record
+
+
+@pytest.fixture(scope="module")
+def lab_seq():
+    return record("cluttered_lab", steps=30, camera={"clutter_rate": 0.0, "miss_prob": 0.0,
+                                                     "fov_h_deg": 360.0})
+
+
+def _world(seq, t):
+    truth = seq.truth(t)
+    return np.column_stack([truth.position, truth.yaw])
+
+
+def _view_error(tracker, seq, t, v):
+    rel = to_reference(_world(seq, t), _world(seq, t)[tracker.refs[v]])
+    return float(np.linalg.norm(tracker.poses[v][:, :2] - rel[:, :2], axis=1).mean())
+
+
+@pytest.mark.parametrize("ref", [0, 2, 4])
+def test_view_in_frame_matches_the_truth_seen_from_the_new_reference(ref):
+    rng = np.random.default_rng(ref)
+    world = np.column_stack([rng.normal(0, 3, (5, 3)), rng.uniform(-3, 3, 5)])
+    cov = np.tile(np.diag([0.01, 0.02, 0.03, 0.004]), (5, 1, 1))
+    poses, new = view_in_frame(to_reference(world, world[1]), cov, ref)
+    assert np.allclose(poses, to_reference(world, world[ref]), atol=1e-12)
+    assert np.allclose(new[ref], 1e-9 * np.eye(4))
+    others = [j for j in range(5) if j != ref]
+    assert np.all(np.linalg.eigvalsh(new[others]) > 0)
+    # the new origin's uncertainty is added: never more certain than before
+    assert np.all(np.trace(new[others][:, :3, :3], axis1=1, axis2=2) > 0.06 - 1e-12)
+
+
+def test_yaw_vote_finds_the_heading_that_explains_the_detections(lab_seq):
+    t = 10
+    world = _world(lab_seq, t)
+    frame = lab_seq.frame(t)
+    j = int(np.argmax(frame.bearings.valid.sum(1)))
+    assert frame.bearings.valid[j].sum() >= 2
+    wrong = world.copy()
+    wrong[j, 3] += np.radians(100.0)
+    yaw, best, now = yaw_vote(wrong, frame, j)
+    assert best >= 2 and now == 0
+    assert abs(np.angle(np.exp(1j * (yaw - world[j, 3])))) < np.radians(3.0)
+    assert yaw_vote(world, frame, j)[2] == best  # the true heading explains as many
+
+
+def _converged(seq, steps=13, **opts):
+    """A PGO tracker after ``steps`` frames of the lab record (every view right by then)."""
+    t = PGOTracker(PGOOptions(**opts))
+    for k in range(steps):
+        t.update(seq.frame(k))
+    return t
+
+
+@pytest.mark.parametrize("consensus", [True, False])
+def test_consensus_brings_every_view_to_the_right_configuration(lab_seq, consensus):
+    """Measured on this record: without the consensus four of the five views start in a wrong
+    rotation / set of headings and are still there 20 frames later; with it all are right."""
+    t = PGOTracker(PGOOptions(view_consensus=consensus, revote_margin=None))
+    for k in range(20):
+        t.update(lab_seq.frame(k))
+    worst = max(_view_error(t, lab_seq, 19, v) for v in range(5))
+    assert (worst < 0.3) if consensus else (worst > 0.8), worst
+
+
+def test_explained_counts_equal_the_current_counts_of_yaw_vote(lab_seq):
+    rng = np.random.default_rng(0)
+    for t in (3, 11, 20):
+        frame = lab_seq.frame(t)
+        poses = _world(lab_seq, t)
+        poses[:, 3] += rng.normal(0.0, 0.5, 5) * (rng.random(5) < 0.5)
+        want = [yaw_vote(poses, frame, j)[2] for j in range(5)]
+        assert explained_counts(poses, frame).tolist() == want
+
+
+@pytest.mark.parametrize("margin", [2, None])
+def test_a_confident_wrong_heading_is_re_voted(lab_seq, margin):
+    """A robot's heading turned by 100 degrees with a tight variance: only the re-vote turns
+    it back (its detections no longer match anything, so the solve never sees them)."""
+    t = _converged(lab_seq, revote_margin=margin, view_consensus=True)
+    t.opt = replace(t.opt, view_consensus=False)  # the re-vote alone
+    v = 0
+    assert _view_error(t, lab_seq, 12, v) < 0.3
+    ref = int(t.refs[v])
+    j = next(i for i in range(5) if i != ref and lab_seq.frame(13).bearings.valid[i].sum() >= 2)
+    t.poses[v][j, 3] += np.radians(100.0)
+    t.cov[v][j, 3, 3] = 1e-4
+    t.update(lab_seq.frame(13))
+    rel = to_reference(_world(lab_seq, 13), _world(lab_seq, 13)[ref])
+    err = np.degrees(abs(np.angle(np.exp(1j * (t.poses[v][j, 3] - rel[j, 3])))))
+    assert (err < 10.0) if margin else (err > 45.0), err
+
+
+@pytest.mark.parametrize("consensus", [True, False])
+def test_a_view_turned_about_its_reference_restarts_from_the_best_view(lab_seq, consensus):
+    """View 1 turned by 150 degrees about its reference (ranges cannot see it; every heading
+    turns with it): with the consensus it is rebuilt from the best view within a few frames
+    (once its running solve cost exceeds the best view's)."""
+    t = _converged(lab_seq, revote_margin=None)
+    assert max(_view_error(t, lab_seq, 12, v) for v in range(5)) < 0.3
+    t.opt = replace(t.opt, view_consensus=consensus)
+    c, s = np.cos(np.radians(150.0)), np.sin(np.radians(150.0))
+    p = t.poses[1].copy()
+    t.poses[1][:, 0], t.poses[1][:, 1] = c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]
+    t.poses[1][:, 3] = p[:, 3] + np.radians(150.0)
+    t.poses[1][1] = 0.0
+    for k in range(13, 18):
+        t.update(lab_seq.frame(k))
+    err = _view_error(t, lab_seq, 17, 1)
+    assert (err < 0.5) if consensus else (err > 1.0), err
+
+
+def test_consensus_and_revote_options_are_validated():
+    with pytest.raises(ValueError, match="revote_margin"):
+        PGOOptions(revote_margin=0)
+    with pytest.raises(ValueError, match="revote_margin"):
+        PGOOptions(revote_margin=1.5)  # type: ignore[arg-type]
