@@ -1,7 +1,8 @@
 """Training configuration: one frozen dataclass read strictly from YAML.
 
 ``configs/train/<name>.yaml`` holds the fields of :class:`TrainConfig`; unknown keys and bad
-values raise ``ValueError`` naming the field, the value and what is allowed.
+values raise ``ValueError`` naming the field, the value and what is allowed (ranges and choices
+declared on the fields, :mod:`amber_env.checked`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from typing import Any
 
 import yaml
 
+from amber_env.checked import Checked, choice, num
+
 __all__ = ["TrainConfig", "load_train_config", "CONFIG_DIR"]
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "train"
@@ -20,7 +23,7 @@ EXTRACTORS = ("deepsets", "attention")
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Checked):
     """PPO on a swarm scenario with a tracker in the loop; one policy shared by every robot.
 
     ``init_policy`` starts from a saved policy's weights (e.g. fine-tune an oracle policy with
@@ -34,52 +37,43 @@ class TrainConfig:
     scenario: str = "cluttered_lab"
     env: dict[str, Any] = field(default_factory=dict)
     robots: tuple[int, ...] = (4,)
-    slots: int = 16
+    slots: int = num(16, 1, integer=True)
     tracker: str = "oracle"
     tracker_kwargs: dict[str, Any] = field(default_factory=dict)
     covariance_features: bool = False
-    neighbours: int = 4
-    seed: int = 0
-    total_timesteps: int = 1_000_000
-    learning_rate: float = 3e-4
-    n_steps: int = 128
-    batch_size: int = 1024
-    n_epochs: int = 5
-    gamma: float = 0.98
-    gae_lambda: float = 0.95
-    ent_coef: float = 0.0
-    clip_range: float = 0.2
-    log_std_init: float = -0.5
+    neighbours: int = num(4, 0, integer=True)
+    seed: int = num(0, 0, integer=True)
+    total_timesteps: int = num(1_000_000, 1, integer=True)
+    learning_rate: float = num(3e-4, 0.0, lo_open=True, finite=True)
+    n_steps: int = num(128, 1, integer=True)
+    batch_size: int = num(1024, 1, integer=True)
+    n_epochs: int = num(5, 1, integer=True)
+    gamma: float = num(0.98, 0.0, 1.0)
+    gae_lambda: float = num(0.95, 0.0, 1.0)
+    ent_coef: float = num(0.0, 0.0, finite=True)
+    clip_range: float = num(0.2, 0.0, lo_open=True, finite=True)
+    log_std_init: float = num(-0.5, finite=True)
     normalize_reward: bool = True
-    extractor: str = "deepsets"
-    hidden: int = 64
-    features_dim: int = 128
-    curriculum_threshold: float = 0.8
-    curriculum_window: int = 20
-    checkpoint_every: int = 100_000
+    extractor: str = choice("deepsets", *EXTRACTORS)
+    hidden: int = num(64, 1, integer=True)
+    features_dim: int = num(128, 1, integer=True)
+    curriculum_threshold: float = num(0.8, 0.0, 1.0)
+    curriculum_window: int = num(20, 1, integer=True)
+    checkpoint_every: int = num(100_000, 1, integer=True)
     out_dir: str = "out/train"
     save_path: str | None = None
     init_policy: str | None = None
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "robots", tuple(int(r) for r in self.robots))
+    def _check(self) -> None:
+        try:
+            object.__setattr__(self, "robots", tuple(int(r) for r in self.robots))
+        except (TypeError, ValueError):
+            raise ValueError(f"TrainConfig.robots={self.robots!r} must be a list of ints") from None
         if not self.robots or min(self.robots) < 2:
             raise ValueError(f"TrainConfig.robots={self.robots!r}: need >= 1 stage, each >= 2")
         if self.slots < max(self.robots):
             raise ValueError(f"TrainConfig.slots={self.slots!r} must be >= max(robots)="
                              f"{max(self.robots)}")
-        if self.extractor not in EXTRACTORS:
-            raise ValueError(f"TrainConfig.extractor={self.extractor!r}; allowed {EXTRACTORS}")
-        for name in ("total_timesteps", "n_steps", "batch_size", "n_epochs", "hidden",
-                     "features_dim", "curriculum_window", "checkpoint_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"TrainConfig.{name}={v!r} must be an int >= 1")
-        if not 0.0 <= self.curriculum_threshold <= 1.0:
-            raise ValueError(f"TrainConfig.curriculum_threshold={self.curriculum_threshold!r} "
-                             "must lie in [0, 1]")
-        if self.neighbours < 0:
-            raise ValueError(f"TrainConfig.neighbours={self.neighbours!r} must be >= 0")
 
     def env_kwargs(self, robots: int) -> dict[str, Any]:
         """Keyword arguments of ``swarm_v0.parallel_env`` for one stage."""

@@ -4,7 +4,8 @@
 declare a field's allowed values in its metadata; a dataclass deriving from :class:`Checked`
 checks every such field after ``__init__`` (``ValueError`` naming ``Class.field=value`` and what
 is allowed) and then calls its own ``_check`` for cross-field rules. Every configuration
-dataclass of the project uses this one mechanism (``amber_env.config`` and the training configs).
+dataclass of the project uses this one mechanism (``amber_env.config``, the training configs,
+the tracker options and ``agents.config.TrainConfig``).
 """
 
 from __future__ import annotations

@@ -123,8 +123,23 @@ def test_a_view_turned_about_its_reference_restarts_from_the_best_view(lab_seq, 
     assert (err < 0.5) if consensus else (err > 1.0), err
 
 
-def test_consensus_and_revote_options_are_validated():
+def test_tracker_options_are_validated_naming_field_and_value():
+    from agents.config import TrainConfig
+    from amber_loc.trackers import EKFOptions
+    from amber_loc.trackers.anyamber import AnyAmberOptions
     with pytest.raises(ValueError, match="revote_margin"):
         PGOOptions(revote_margin=0)
     with pytest.raises(ValueError, match="revote_margin"):
         PGOOptions(revote_margin=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"PGOOptions.method='x'.*\['lm', 'gauss_newton'\]"):
+        PGOOptions(method="x")
+    with pytest.raises(ValueError, match=r"PGOOptions.iterations=0 is out of range"):
+        PGOOptions(iterations=0)
+    with pytest.raises(ValueError, match="PGOOptions.init_sigma"):
+        PGOOptions(init_sigma=(1.0, -1.0))
+    with pytest.raises(ValueError, match=r"EKFOptions.gate=0.0 is out of range"):
+        EKFOptions(gate=0.0)
+    with pytest.raises(ValueError, match=r"AnyAmberOptions.range_mode='x'.*'filtered', 'raw'"):
+        AnyAmberOptions(range_mode="x")
+    with pytest.raises(ValueError, match=r"TrainConfig.gamma=2.0 is out of range"):
+        TrainConfig(gamma=2.0)

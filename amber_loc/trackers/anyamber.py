@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from amber_env.checked import Checked, choice, num
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from ..model import AnyAmberModel
@@ -49,7 +50,7 @@ __all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "k
 
 
 @dataclass(frozen=True)
-class AnyAmberOptions:
+class AnyAmberOptions(Checked):
     """Which stages run and how (see the module docstring).
 
     Attributes:
@@ -78,44 +79,29 @@ class AnyAmberOptions:
     cpgo: bool = True
     egat: bool = True
     rpgo: bool = True
-    cpgo_iterations: int = 3
-    rpgo_iterations: int = 5
-    range_sigma_floor: float = 0.03
-    egat_var_floor: float = 1e-3
+    cpgo_iterations: int = num(3, 1, integer=True)
+    rpgo_iterations: int = num(5, 1, integer=True)
+    range_sigma_floor: float = num(0.03, 0.0, lo_open=True, finite=True)
+    egat_var_floor: float = num(1e-3, 0.0, lo_open=True, finite=True)
     egat_range_sigma: float | None = 0.1
-    range_mode: str = "filtered"
-    raw_gate: float = 3.0
+    range_mode: str = choice("filtered", "filtered", "raw")
+    raw_gate: float = num(3.0, 0.0, lo_open=True)
     egat_observed_only: bool = True
     egat_gate: float | None = None
     pgo: PGOOptions = field(default_factory=PGOOptions)
 
-    def __post_init__(self) -> None:
-        for name in ("gru", "cpgo", "egat", "rpgo"):
+    def _check(self) -> None:
+        for name in ("gru", "cpgo", "egat", "rpgo", "egat_observed_only"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"AnyAmberOptions.{name}={getattr(self, name)!r} must be a bool")
         if not (self.cpgo or self.egat or self.rpgo):
             raise ValueError("AnyAmberOptions: cpgo, egat and rpgo are all False; at least one "
                              "estimation stage must run")
-        for name in ("cpgo_iterations", "rpgo_iterations"):
+        for name in ("egat_range_sigma", "egat_gate"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"AnyAmberOptions.{name}={v!r} must be an int >= 1")
-        for name in ("range_sigma_floor", "egat_var_floor"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and 0 < v < float("inf")):
-                raise ValueError(f"AnyAmberOptions.{name}={v!r} must be a positive number")
-        s = self.egat_range_sigma
-        if s is not None and not (isinstance(s, int | float) and 0 < s < float("inf")):
-            raise ValueError(f"AnyAmberOptions.egat_range_sigma={s!r} must be None or > 0")
-        if self.range_mode not in ("filtered", "raw"):
-            raise ValueError(f"AnyAmberOptions.range_mode={self.range_mode!r}; allowed "
-                             "'filtered' (the GRU's ranges), 'raw' (raw ranges vetted by it)")
-        g = self.egat_gate
-        if g is not None and not (isinstance(g, int | float) and not isinstance(g, bool)
-                                  and 0 < g < float("inf")):
-            raise ValueError(f"AnyAmberOptions.egat_gate={g!r}; allowed None or a number > 0")
-        if not (isinstance(self.raw_gate, int | float) and self.raw_gate > 0):
-            raise ValueError(f"AnyAmberOptions.raw_gate={self.raw_gate!r} must be > 0")
+            if v is not None and not (isinstance(v, int | float) and not isinstance(v, bool)
+                                      and 0 < v < float("inf")):
+                raise ValueError(f"AnyAmberOptions.{name}={v!r}; allowed None or a number > 0")
         if not isinstance(self.pgo, PGOOptions):
             raise ValueError(f"AnyAmberOptions.pgo must be a PGOOptions, got {type(self.pgo)}")
 

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from amber_env.checked import Checked, num
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from .base import UNKNOWN_VAR, Estimate, map_view
@@ -40,24 +41,19 @@ __all__ = ["EKFTracker", "EKFOptions", "multilaterate", "robust_multilaterate",
 
 
 @dataclass(frozen=True)
-class EKFOptions:
-    range_sigma: float = 0.1
-    bias: float = 0.0
-    gate: float = 10.83  # chi2(1) at 99.9 %
-    q_odom_vel: float = 0.05
-    q_odom_yaw: float = 0.05
-    q_walk: float = 1.0
-    q_walk_yaw: float = 0.5
-    ground_z: float = 0.0
-    reinit_after: float = 2.0
-    inlier_m: float = 0.5
+class EKFOptions(Checked):
+    """EKF noise, gating and initialization settings (validated: positive where noted)."""
 
-    def __post_init__(self) -> None:
-        for name in ("range_sigma", "gate", "q_odom_vel", "q_odom_yaw", "q_walk", "q_walk_yaw",
-                     "reinit_after", "inlier_m"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"EKFOptions.{name}={value!r} must be a positive number")
+    range_sigma: float = num(0.1, 0.0, lo_open=True, finite=True)
+    bias: float = num(0.0, finite=True)
+    gate: float = num(10.83, 0.0, lo_open=True, finite=True)  # chi2(1) at 99.9 %
+    q_odom_vel: float = num(0.05, 0.0, lo_open=True, finite=True)
+    q_odom_yaw: float = num(0.05, 0.0, lo_open=True, finite=True)
+    q_walk: float = num(1.0, 0.0, lo_open=True, finite=True)
+    q_walk_yaw: float = num(0.5, 0.0, lo_open=True, finite=True)
+    ground_z: float = num(0.0, finite=True)
+    reinit_after: float = num(2.0, 0.0, lo_open=True, finite=True)
+    inlier_m: float = num(0.5, 0.0, lo_open=True, finite=True)
 
 
 def anchors_coplanar(anchors: np.ndarray, tol: float = 0.1) -> bool:

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from amber_env.checked import Checked, choice, num
 from amber_env.geometry import body_to_world
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
@@ -87,41 +88,46 @@ def single_thread() -> Iterator[None]:
 
 
 @dataclass(frozen=True)
-class PGOOptions:
-    range_sigma: float = 0.1
-    bias: float = 0.0
-    bearing_sigma_deg: float = 1.0
-    huber_scale: float = 2.0
-    iterations: int = 10
+class PGOOptions(Checked):
+    """PGO tracker settings (see the module docstring for each step); ranges and choices are
+    declared on the fields (:mod:`amber_env.checked`), the rest checked in ``_check``."""
+
+    range_sigma: float = num(0.1, 0.0, lo_open=True, finite=True)
+    bias: float = num(0.0, finite=True)
+    bearing_sigma_deg: float = num(1.0, 0.0, lo_open=True, finite=True)
+    huber_scale: float = num(2.0, 0.0, lo_open=True, finite=True)
+    iterations: int = num(10, 1, integer=True)
     association: str = "nearest"
-    cos_threshold: float = 0.99
+    cos_threshold: float = num(0.99, 0.0, 1.0, lo_open=True)
     decentralized: bool = True
-    q_vel: float = 0.1
-    q_yaw: float = 0.1
-    q_walk: float = 1.0
-    q_walk_yaw: float = 1.0
+    q_vel: float = num(0.1, 0.0, finite=True)
+    q_yaw: float = num(0.1, 0.0, finite=True)
+    q_walk: float = num(1.0, 0.0, finite=True)
+    q_walk_yaw: float = num(1.0, 0.0, finite=True)
     init_sigma: tuple[float, float] = (2.0, 3.14)
-    divergence_cost: float = 50.0
-    reinit_gap: float = 2.5
+    divergence_cost: float = num(50.0, 0.0, lo_open=True, finite=True)
+    reinit_gap: float = num(2.5, 0.0, lo_open=True, finite=True)
     resolve: bool = False
     mirror_check: bool = True
-    method: str = "lm"
+    method: str = choice("lm", "lm", "gauss_newton")
     robust: bool = True
     gate_sigma: float | None = 4.0
-    gate_frames: str = "map"
-    lost_frames: int = 3
+    gate_frames: str = choice("map", "map", "all")
+    lost_frames: int = num(3, 1, integer=True)
     heading_check: bool = True
     view_consensus: bool = True
     revote_margin: int | None = 2
 
-    def __post_init__(self) -> None:
-        if self.method not in ("lm", "gauss_newton"):
-            raise ValueError(f"PGOOptions.method={self.method!r}; allowed 'lm', 'gauss_newton'")
-        if self.gate_frames not in ("map", "all"):
-            raise ValueError(f"PGOOptions.gate_frames={self.gate_frames!r}; allowed 'map' "
-                             "(gate map-frame views only), 'all'")
+    def _check(self) -> None:
         if self.gate_sigma is not None and not self.gate_sigma > 0:
             raise ValueError(f"PGOOptions.gate_sigma={self.gate_sigma!r} must be > 0 or None")
+        m = self.revote_margin
+        if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m < 1):
+            raise ValueError(f"PGOOptions.revote_margin={m!r}; allowed None or an int >= 1")
+        s = self.init_sigma
+        if len(s) != 2 or not all(isinstance(x, int | float) and 0 < x < np.inf for x in s):
+            raise ValueError(f"PGOOptions.init_sigma={s!r}; allowed (position m, yaw rad), "
+                             "both > 0")
         if self.association not in ("nearest", "truth", "none"):
             from ..matching.matcher import parse_method
             try:
@@ -130,18 +136,6 @@ class PGOOptions:
                 raise ValueError(f"PGOOptions.association={self.association!r}; allowed "
                                  f"'nearest', 'truth', 'none' or a matcher method: {err}"
                                  ) from None
-        for name in ("range_sigma", "bearing_sigma_deg", "huber_scale", "cos_threshold",
-                     "divergence_cost", "reinit_gap"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"PGOOptions.{name}={v!r} must be a positive number")
-        for name in ("iterations", "lost_frames"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"PGOOptions.{name}={v!r} must be an int >= 1")
-        m = self.revote_margin
-        if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m < 1):
-            raise ValueError(f"PGOOptions.revote_margin={m!r}; allowed None or an int >= 1")
 
 
 def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
