@@ -238,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--max-frames", type=int, default=None, help="cap test frames per case")
     ev.add_argument("--checkpoint", default=None,
                     help="run this AnyAmber checkpoint as method 'anyamber' (no fine-tuning)")
-    ev.add_argument("--range-mode", default="filtered", choices=("filtered", "raw"),
+    ev.add_argument("--range-mode", default="raw", choices=("filtered", "raw"),
                     help="AnyAmber: the GRU's ranges, or raw ranges vetted by the GRU")
     ev.add_argument("--association", default="nearest",
                     help="AnyAmber's bearing association at test time (a matcher id, e.g. "

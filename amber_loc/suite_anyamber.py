@@ -57,7 +57,7 @@ class AnyAmberMethods:
 
     def __init__(self, checkpoint: str | None = None, pretrained: str | None = None,
                  config: FinetuneConfig | None = None, save_dir: str | Path | None = None,
-                 log: Callable[[str], None] = print, range_mode: str = "filtered",
+                 log: Callable[[str], None] = print, range_mode: str = "raw",
                  association: str = "nearest") -> None:
         self.checkpoint, self.pretrained = checkpoint, pretrained
         self.range_mode, self.association = range_mode, association
@@ -92,7 +92,7 @@ class AnyAmberMethods:
 
     @staticmethod
     def options(stages: dict[str, bool], bias: float,
-                range_mode: str = "filtered") -> AnyAmberOptions:
+                range_mode: str = "raw") -> AnyAmberOptions:
         base = AnyAmberOptions(range_mode=range_mode)
         flags: dict[str, Any] = dict(stages)
         return replace(base, pgo=replace(base.pgo, bias=bias), **flags)

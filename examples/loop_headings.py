@@ -4,7 +4,9 @@ Records ``episodes`` episodes of the shipped oracle formation policy driving on 
 then replays every tracker on the same frames and prints, over all robot-frames, the median
 and 90th percentile of the x-y position error and of the heading error, and the fraction of
 headings more than 30 degrees off: what a controller that steers by its own heading feels.
-``anyamber-all-egat`` takes EGAT's output on every coordinate (``egat_observed_only=False``).
+``anyamber`` is the default tracker (GRU-vetted raw ranges), ``anyamber-filtered`` the paper's
+filtered ranges, ``anyamber-all-egat`` the filtered one taking EGAT's output on every coordinate
+(``egat_observed_only=False``).
 
     python examples/loop_headings.py --episodes 4
 """
@@ -43,9 +45,10 @@ def trackers() -> dict[str, Callable[[], Any]]:
     return {
         "pgo": PGOTracker,
         "anyamber": AnyAmberTracker,
+        "anyamber-filtered": lambda: AnyAmberTracker(
+            options=AnyAmberOptions(range_mode="filtered")),
         "anyamber-all-egat": lambda: AnyAmberTracker(
-            options=AnyAmberOptions(egat_observed_only=False)),
-        "anyamber-raw": lambda: AnyAmberTracker(options=AnyAmberOptions(range_mode="raw")),
+            options=AnyAmberOptions(range_mode="filtered", egat_observed_only=False)),
     }
 
 
@@ -64,7 +67,8 @@ def errors(make: Callable[[], Any], episodes: list[tuple[list, list]]) -> dict[s
 
 
 def main(episodes: int = 4, steps: int = 200, scenario: str = "anchored_lab",
-         seed: int = 1000, methods: str = "pgo,anyamber,anyamber-all-egat,anyamber-raw"
+         seed: int = 1000,
+         methods: str = "pgo,anyamber-filtered,anyamber-all-egat,anyamber"
          ) -> dict[str, dict[str, float]]:
     torch.set_num_threads(1)
     data = record(episodes, steps, scenario, seed)
@@ -86,5 +90,5 @@ if __name__ == "__main__":
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--scenario", default="anchored_lab")
-    p.add_argument("--methods", default="pgo,anyamber,anyamber-all-egat,anyamber-raw")
+    p.add_argument("--methods", default="pgo,anyamber-filtered,anyamber-all-egat,anyamber")
     main(**vars(p.parse_args()))

@@ -8,9 +8,12 @@ batched call per stage:
    frame, a gap of ``reinit_gap`` s or a diverged solve re-initializes by multilateration or
    MDS + bearings).
 2. **Ranges**: the sensor-embedded GRU filters each range slot's last ``window`` raw values into
-   a range and a variance (:class:`~amber_loc.nn.range_stream.RangeStream`); ranges whose
-   innovation against the prior exceeds ``gate_sigma`` are dropped. Without the GRU the raw
-   ranges minus the calibrated bias are used with a fixed sigma.
+   a range and a variance (:class:`~amber_loc.nn.range_stream.RangeStream`); by default
+   (``range_mode="raw"``) a raw range (minus the calibrated bias) is kept when it lies within
+   ``raw_gate`` GRU sigmas of the GRU's range, with ``filtered`` the GRU's range and variance
+   replace it (the paper); ranges whose innovation against the prior exceeds ``gate_sigma`` are
+   dropped. Without the GRU the raw ranges minus the calibrated bias are used with a fixed
+   sigma.
 3. **Association** of the anonymous bearings (``pgo.association``: ``truth`` in training and as
    an upper bound, ``nearest`` handcraft matcher, ``none``); the estimate's ``info`` says which.
 4. **CPGO**: ``cpgo_iterations`` LM iterations from the prior with this frame's observations:
@@ -68,9 +71,11 @@ class AnyAmberOptions(Checked):
         egat_range_sigma: range sigma (m) written into EGAT's graph (it was pretrained with the
             fixed 0.1 m of raw ranges; the GRU's own sigmas would be out of its training
             distribution); ``None`` passes the GRU's sigmas through.
-        range_mode: ``"filtered"`` (the paper: the GRU's range and sigma replace the raw range)
-            or ``"raw"`` (the raw range minus the calibrated bias with ``pgo.range_sigma``, kept
-            only within ``raw_gate`` GRU sigmas of the GRU's range: no filter lag).
+        range_mode: ``"raw"`` (default: the raw range minus the calibrated bias with
+            ``pgo.range_sigma``, kept only within ``raw_gate`` GRU sigmas of the GRU's range: the
+            GRU vets, no filter lag) or ``"filtered"`` (the paper: the GRU's range and sigma
+            replace the raw range). Raw was better on all eight test scenes (README, Table II
+            and design alternative (a)) and in the control loop.
         pgo: prediction, initialization, association, gating, divergence
             (:class:`~amber_loc.trackers.pgo.PGOOptions`).
     """
@@ -84,7 +89,7 @@ class AnyAmberOptions(Checked):
     range_sigma_floor: float = num(0.03, 0.0, lo_open=True, finite=True)
     egat_var_floor: float = num(1e-3, 0.0, lo_open=True, finite=True)
     egat_range_sigma: float | None = 0.1
-    range_mode: str = choice("filtered", "filtered", "raw")
+    range_mode: str = choice("raw", "filtered", "raw")
     raw_gate: float = num(3.0, 0.0, lo_open=True)
     egat_observed_only: bool = True
     egat_gate: float | None = None
