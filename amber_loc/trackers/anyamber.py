@@ -65,9 +65,10 @@ class AnyAmberOptions(Checked):
             (:func:`keep_unobservable`); ``False`` takes all of it (the paper's pipeline).
         egat_gate: a robot whose EGAT correction exceeds ``egat_gate`` CPGO sigmas on some
             coordinate keeps the CPGO pose and covariance as its RPGO prior; ``None`` (default,
-            the paper's pipeline): no gate. Measured in the README: 1.0 helps EGATs tuned on
-            one trajectory (Table II mean 1.042 m vs 1.188) but blocks what more tuning
-            data buys (Fig. 2: 5 trajectories 0.59 m with it, 0.21 without) and RCV.
+            the paper's pipeline): no gate. Measured in the README (filtered ranges): 1.0
+            helps EGATs tuned on one trajectory (Table II mean 1.042 m vs 1.188) but blocks
+            what more tuning data buys (Fig. 2: 5 trajectories 0.59 m with it, 0.21 without)
+            and RCV.
         egat_range_sigma: range sigma (m) written into EGAT's graph (it was pretrained with the
             fixed 0.1 m of raw ranges; the GRU's own sigmas would be out of its training
             distribution); ``None`` passes the GRU's sigmas through.
