@@ -21,8 +21,7 @@ from ..problem import REF_MAP, to_reference
 from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
 
 __all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "pair_ranges",
-           "resolve_rotation", "bearing_matches", "vote_yaws", "yaw_vote",
-           "explained_counts"]
+           "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts"]
 
 
 def locate_robots(frame: MeasurementFrame, robots, rng: np.random.Generator,
@@ -262,27 +261,13 @@ def bearing_matches(poses: np.ndarray, frame: MeasurementFrame, cos_match: float
     return int(((cos.max(2) >= cos_match) & b.valid[obs]).sum())
 
 
-def vote_yaws(poses: np.ndarray, frame: MeasurementFrame, robots: np.ndarray,
-              tol: float = np.radians(3.0)) -> np.ndarray:
-    """Headings of ``robots`` from their own anonymous bearings and the others' positions.
-
-    Every (detection, candidate robot) pair proposes ``yaw = world direction - measured
-    azimuth``; the proposal that puts most of the robot's detections within ``tol`` of some
-    robot wins, if it explains at least two (or the only other robot). Others keep their yaw.
-    """
-    out = poses.copy()
-    n = poses.shape[0]
-    for j in robots:
-        yaw, best, _ = yaw_vote(poses, frame, int(j), tol)
-        if best >= 2 or (n == 2 and best >= 1):
-            out[j, 3] = yaw
-    return out
-
-
 def yaw_vote(poses: np.ndarray, frame: MeasurementFrame, j: int,
              tol: float = np.radians(3.0)) -> tuple[float, int, int]:
-    """Robot ``j``'s best heading proposal (see :func:`vote_yaws`), the number of its
-    detections it explains, and the number its current heading explains."""
+    """Robot ``j``'s heading from its own anonymous bearings and the others' positions.
+
+    Every (detection, candidate robot) pair proposes ``yaw = world direction - measured
+    azimuth``; returns the proposal that puts most of ``j``'s detections within ``tol`` of some
+    robot, the number it explains, and the number ``j``'s current heading explains."""
     b = frame.bearings
     az = np.arctan2(b.vectors[j, :, 1], b.vectors[j, :, 0])[b.valid[j]]
     if az.size == 0:

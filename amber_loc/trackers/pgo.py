@@ -180,8 +180,7 @@ def view_in_frame(poses: np.ndarray, cov: np.ndarray, ref: int
     """A robot-frame view's poses (N, 4) and covariances (N, 4, 4) re-expressed in robot
     ``ref``'s frame (``ref`` at the origin): position blocks rotated, the new reference's own
     position variance added to every other robot (the uncertainty of the new origin)."""
-    out = to_reference(poses, poses[ref])
-    out[ref] = 0.0
+    out = to_reference(poses, poses[ref])  # ref itself lands on the identity
     c, s = np.cos(poses[ref, 3]), np.sin(poses[ref, 3])
     rot = np.eye(4)
     rot[:2, :2] = [[c, s], [-s, c]]
@@ -337,10 +336,15 @@ class PGOTracker:
                 continue
             turn = check.update(self.poses[v], frame, dt)
             hit = np.flatnonzero(np.isfinite(turn))
-            self.poses[v][hit, 3] = np.angle(np.exp(1j * (self.poses[v][hit, 3] + turn[hit])))
-            self.cov[v][hit, 3, :] = 0.0
-            self.cov[v][hit, :, 3] = 0.0
-            self.cov[v][hit, 3, 3] = 0.1
+            self._fresh_heading(v, hit, self.poses[v][hit, 3] + turn[hit])
+
+    def _fresh_heading(self, v: int, robots, yaw) -> None:
+        """Give ``robots`` of view ``v`` a new heading ``yaw``: uncorrelated, variance 0.1 rad^2
+        (0.3 rad)."""
+        self.poses[v][robots, 3] = np.angle(np.exp(1j * np.asarray(yaw, float)))
+        self.cov[v][robots, 3, :] = 0.0
+        self.cov[v][robots, :, 3] = 0.0
+        self.cov[v][robots, 3, 3] = 0.1
 
     def _recover_lost(self, frame: MeasurementFrame) -> None:
         """Map-frame views: a robot whose tag-anchor ranges the gate rejects (at least 3
@@ -485,10 +489,7 @@ class PGOTracker:
             else:
                 ok = margin is not None and best >= max(2, now + margin)
             if ok and yaw != self.poses[v][j, 3]:
-                self.poses[v][j, 3] = yaw
-                self.cov[v][j, 3, :] = 0.0  # a fresh heading: uncorrelated, 0.3 rad
-                self.cov[v][j, :, 3] = 0.0
-                self.cov[v][j, 3, 3] = 0.1
+                self._fresh_heading(v, j, yaw)
 
     def _initialize(self, frame: MeasurementFrame, v: int, ref: int) -> None:
         s_pos, s_yaw = self.opt.init_sigma
