@@ -74,22 +74,32 @@ def _add_range_terms(problem: Problem, prior: np.ndarray, h: np.ndarray, g: np.n
     if i.size == 0:
         return
     j = np.asarray(problem.range_j, np.int64).reshape(-1)
-    a = np.asarray(problem.range_a, float).reshape(-1, 3)
-    b = np.asarray(problem.range_b, float).reshape(-1, 3)
-    ra = _rotated(prior[i, 3], a)
     to_fixed = j < 0
+    jj, w, res, jac_i, jac_j = _range_jacobians(
+        prior, i, j, np.asarray(problem.range_a, float).reshape(-1, 3),
+        np.asarray(problem.range_b, float).reshape(-1, 3), to_fixed,
+        np.asarray(problem.range_value, float).reshape(-1),
+        np.asarray(problem.range_sigma, float).reshape(-1))
+    for idx, jac, sel in ((i, jac_i, np.ones_like(to_fixed)), (jj, jac_j, ~to_fixed)):
+        np.add.at(h, idx[sel], (w[sel, None, None] * jac[sel, :, None] * jac[sel, None, :]))
+        np.add.at(g, idx[sel], (w[sel] * res[sel])[:, None] * jac[sel])
+
+
+def _range_jacobians(prior: np.ndarray, i: np.ndarray, j: np.ndarray, a: np.ndarray,
+                     b: np.ndarray, to_fixed: np.ndarray, value: np.ndarray, sigma: np.ndarray):
+    """Per range (E,): the other end's row ``jj`` (0 for a fixed point), the Huber-weighted
+    information ``w``, the residual and the (E, 4) Jacobians of both ends at the prior."""
+    ra = _rotated(prior[i, 3], a)
     jj = np.where(to_fixed, 0, j)
     rb = _rotated(prior[jj, 3], b)
     p_b = np.where(to_fixed[:, None], b, prior[jj, :3] + rb)
     u, d = _unit(prior[i, :3] + ra - p_b)
-    res = np.asarray(problem.range_value, float).reshape(-1) - d
-    sig = np.maximum(np.asarray(problem.range_sigma, float).reshape(-1), 1e-3)
+    res = value - d
+    sig = np.maximum(sigma, 1e-3)
     w = np.minimum(1.0, GN_HUBER / np.maximum(np.abs(res), 1e-9)) / sig ** 2
     jac_i = np.column_stack([u, u[:, 0] * -ra[:, 1] + u[:, 1] * ra[:, 0]])
     jac_j = -np.column_stack([u, u[:, 0] * -rb[:, 1] + u[:, 1] * rb[:, 0]])
-    for idx, jac, sel in ((i, jac_i, np.ones_like(to_fixed)), (jj, jac_j, ~to_fixed)):
-        np.add.at(h, idx[sel], (w[sel, None, None] * jac[sel, :, None] * jac[sel, None, :]))
-        np.add.at(g, idx[sel], (w[sel] * res[sel])[:, None] * jac[sel])
+    return jj, w, res, jac_i, jac_j
 
 
 def _add_bearing_terms(problem: Problem, prior: np.ndarray, h: np.ndarray,
@@ -102,15 +112,23 @@ def _add_bearing_terms(problem: Problem, prior: np.ndarray, h: np.ndarray,
         return
     obs, tgt = obs[sel], tgt[sel]
     vec = np.asarray(problem.bearing_vec, float).reshape(-1, 3)[sel]
+    info, rhs = _bearing_info(prior, obs, tgt, vec)
+    np.add.at(h, (tgt, slice(0, 3), slice(0, 3)), info)  # type: ignore[arg-type]
+    np.add.at(g, (tgt, slice(0, 3)), rhs)  # type: ignore[arg-type]
+
+
+def _bearing_info(prior: np.ndarray, obs: np.ndarray, tgt: np.ndarray, vec: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Information (E, 3, 3) and right-hand side (E, 3) of each bearing as a position
+    measurement of its target: the observer (``obs`` < 0: the reference, at the origin) at its
+    prior, the lateral offset of the measured ray from the prior target weighted by
+    ``1 / (max(d, 0.3) GN_BEARING_SIGMA)^2`` across the ray."""
     o_pose = np.where((obs >= 0)[:, None], prior[np.maximum(obs, 0)], 0.0)
     w = _rotated(o_pose[:, 3], vec)
     u, d = _unit(prior[tgt, :3] - o_pose[:, :3])
     proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
     info = proj / (np.maximum(d, 0.3) * GN_BEARING_SIGMA)[:, None, None] ** 2
-    lateral = d[:, None] * (w - u)
-    np.add.at(h, (tgt, slice(0, 3), slice(0, 3)), info)  # type: ignore[arg-type]
-    np.add.at(g, (tgt, slice(0, 3)),  # type: ignore[arg-type]
-              np.einsum("eij,ej->ei", info, lateral))
+    return info, np.einsum("eij,ej->ei", info, d[:, None] * (w - u))
 
 
 def gauss_newton_hint(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
@@ -262,18 +280,9 @@ def _batched_gn_hint(prior: np.ndarray, cov: np.ndarray, obs_flags: np.ndarray,
     g_val: list[np.ndarray] = []
     i, j = rng["i"], rng["j"]
     if i.size:
-        a, bb = rng["a"], rng["b"]
-        ra = _rotated(prior[i, 3], a)
         to_fixed = rng["to_fixed"]
-        jj = np.where(to_fixed, 0, j)
-        rb = _rotated(prior[jj, 3], bb)
-        p_b = np.where(to_fixed[:, None], bb, prior[jj, :3] + rb)
-        u, d = _unit(prior[i, :3] + ra - p_b)
-        res = rng["value"] - d
-        sig = np.maximum(rng["sigma"], 1e-3)
-        w = np.minimum(1.0, GN_HUBER / np.maximum(np.abs(res), 1e-9)) / sig ** 2
-        jac_i = np.column_stack([u, u[:, 0] * -ra[:, 1] + u[:, 1] * ra[:, 0]])
-        jac_j = -np.column_stack([u, u[:, 0] * -rb[:, 1] + u[:, 1] * rb[:, 0]])
+        jj, w, res, jac_i, jac_j = _range_jacobians(prior, i, j, rng["a"], rng["b"], to_fixed,
+                                                    rng["value"], rng["sigma"])
         wr = w * res
         sel = ~to_fixed
         for idx, jac, ww, wwr in ((i, jac_i, w, wr), (jj[sel], jac_j[sel], w[sel], wr[sel])):
@@ -284,17 +293,11 @@ def _batched_gn_hint(prior: np.ndarray, cov: np.ndarray, obs_flags: np.ndarray,
     sel = brg["tgt"] >= 0
     if sel.any():
         ob, tg = brg["obs"][sel], brg["tgt"][sel]
-        vec = brg["vec"][sel]
-        o_pose = np.where((ob >= 0)[:, None], prior[np.maximum(ob, 0)], 0.0)
-        w = _rotated(o_pose[:, 3], vec)
-        u, d = _unit(prior[tg, :3] - o_pose[:, :3])
-        proj = np.eye(3)[None] - u[:, :, None] * u[:, None, :]
-        info = proj / (np.maximum(d, 0.3) * GN_BEARING_SIGMA)[:, None, None] ** 2
-        lateral = d[:, None] * (w - u)
+        info, rhs = _bearing_info(prior, ob, tg, brg["vec"][sel])
         h_idx.append(tg[:, None] * 16 + np.array([0, 1, 2, 4, 5, 6, 8, 9, 10]))
         h_val.append(info.reshape(-1, 9))
         g_idx.append(tg[:, None] * 4 + np.arange(3))
-        g_val.append(np.einsum("eij,ej->ei", info, lateral))
+        g_val.append(rhs)
     h: np.ndarray
     g: np.ndarray
     if h_idx:
