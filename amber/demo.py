@@ -132,7 +132,7 @@ def main(scenario: str = "anchored_lab", steps: int = 200, num_robots: int | Non
     from agents.demo_loop import TrackerPanel, overlay_in_world
     from agents.evaluate import parse_tracker
     from amber_env.geometry import world_to_body
-    from amber_loc.wrappers import LocalizationWrapper
+    from amber_loc.wrappers import LocalizationWrapper, calibrate_range_bias
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     runner = _policy_runner(policy)
@@ -142,7 +142,8 @@ def main(scenario: str = "anchored_lab", steps: int = 200, num_robots: int | Non
     name, kwargs = parse_tracker(tracker)
     env = LocalizationWrapper(base, name, covariance_features=bool(runner and runner.cov),
                               seed=seed, **kwargs)
-    panel = TrackerPanel([t for t in ("pgo", "oracle") if t != tracker], seed=seed)
+    panel = TrackerPanel([t for t in ("pgo", "oracle") if t != tracker], seed=seed,
+                         range_bias=calibrate_range_bias(base.cfg))
     obs, _ = env.reset(seed=seed)
     panel.reset()
     u, log = env.unwrapped, SensorLog()

@@ -16,6 +16,15 @@ checkpoint ``path`` (default: shipped); options ``seed`` and any field of ``AnyA
 ``infos[agent]["loc_error_m"]``: RMS position error (m, x-y-z) of the agent's view over the
 robots it estimates (its own entry excluded in robot-frame views), ``nan`` when it estimates none.
 
+Range bias (``range_bias="calibrate"``, the default): a named ``ekf``, ``pgo`` or ``anyamber``
+tracker gets the global UWB range offset as its ``bias`` option, calibrated once by
+:func:`calibrate_range_bias`: the median of measured minus true line-of-sight range over four short
+episodes of a fresh env with the same config (seeds from ``CALIBRATION_SEED``, zero actions), what a
+deployment measures once against ground truth (the antenna delay) and what ``amber eval``
+calibrates on each scene's fine-tuning part. Without it every range is long by the sensor's
+mean bias (0.15 m by default), which the trackers read as position error. ``range_bias`` may
+also be a number (m) or ``None`` (no correction); a ``bias`` in the tracker options wins.
+
 Covariance features (``covariance_features=True``) append ``1 + 1 + K`` values to each
 observation: the standard deviation (m, sqrt of the position-covariance trace, clipped to
 ``COV_CLIP``) of the agent's own estimate, of its leader estimate (robot 0) and of each of the K
@@ -30,6 +39,7 @@ each call's mean ``loc_error_m`` since the previous call and the returned loss a
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections import deque
 from collections.abc import Callable
@@ -40,16 +50,63 @@ import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from amber_env.belief import Belief, neighbour_order
+from amber_env.config import EnvConfig
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from .trackers.base import Estimate, sanitize
 from .trackers.oracle import truth_in_views, truth_views
 
 __all__ = ["LocalizationWrapper", "NoisyOracleTracker", "get_tracker", "TRACKERS",
-           "COV_CLIP", "cov_feature_count", "truth_in_views"]
+           "BIASED_TRACKERS", "COV_CLIP", "cov_feature_count", "truth_in_views",
+           "calibrate_range_bias"]
 
 COV_CLIP = 10.0  # m: covariance features are clipped here (an unknown entry is 100 m)
 TRUTH_TRACKERS = ("oracle", "noisy-oracle")
+BIASED_TRACKERS = ("ekf", "pgo", "anyamber")  # trackers with a ``bias`` option (range offset)
+CALIBRATION_SEED = 987_654  # the calibration run's env seed (no evaluation seed is near it)
+CALIBRATION_STEPS = 50
+CALIBRATION_RUNS = 4
+
+
+@functools.lru_cache(maxsize=32)
+def calibrate_range_bias(cfg: EnvConfig, steps: int = CALIBRATION_STEPS,
+                         seed: int = CALIBRATION_SEED, runs: int = CALIBRATION_RUNS) -> float:
+    """The global UWB range offset (m) of env config ``cfg``: the median of measured minus true
+    range over the valid line-of-sight, non-outlier ranges of ``runs`` episodes of ``steps``
+    steps of a fresh env (seeds ``seed``, ``seed + 1``, ...; zero actions; each episode draws
+    its own per-pair biases, so the median estimates the sensor's mean offset, not one
+    episode's), 0.0 when it sees no range. Cached per config."""
+    from amber_env import swarm_v0
+    env = swarm_v0.parallel_env(config=cfg)
+    errors = []
+    for run in range(runs):
+        env.reset(seed=seed + run)
+        for _ in range(steps):
+            truth, valid = env.ground_truth(), env.measurements().ranges.valid
+            errors.append(truth.range_error[valid & ~truth.range_outlier & ~truth.range_nlos])
+            if not env.agents:
+                break
+            env.step({a: np.zeros(env.action_space(a).shape, np.float32) for a in env.agents})
+    err = np.concatenate(errors)
+    return float(np.median(err)) if err.size else 0.0
+
+
+def _check_range_bias(range_bias: Any) -> None:
+    if range_bias is None or range_bias == "calibrate":
+        return
+    if isinstance(range_bias, bool) or not isinstance(range_bias, int | float) \
+            or not np.isfinite(range_bias):
+        raise ValueError(f"range_bias={range_bias!r}; allowed 'calibrate', None or a finite "
+                         "number (m)")
+
+
+def _with_bias(name: str, kwargs: dict[str, Any], range_bias: Any, env: Any) -> dict[str, Any]:
+    """``kwargs`` with the range bias added for a tracker that takes one and was given none."""
+    if name not in BIASED_TRACKERS or range_bias is None or "bias" in kwargs:
+        return kwargs
+    value = (calibrate_range_bias(env.unwrapped.cfg) if range_bias == "calibrate"
+             else float(range_bias))
+    return {**kwargs, "bias": value}
 
 
 def cov_feature_count(k: int) -> int:
@@ -179,15 +236,22 @@ class LocalizationWrapper(BaseParallelWrapper):
         seed: seeds the tracker streams when ``reset`` is called without a seed.
         finetune_every: steps between ``tracker.finetune_step(buffer)`` calls (0: never).
         buffer_size: recent ``(frame, truth)`` pairs kept for fine-tuning.
+        range_bias: ``"calibrate"`` (default), a number (m) or ``None``: the range offset given
+            to a named ``ekf`` / ``pgo`` / ``anyamber`` tracker as its ``bias`` (see the module
+            docstring); the value used is :attr:`range_bias` (``None`` when none applies).
         **tracker_kwargs: options of the named tracker.
     """
 
     def __init__(self, env: Any, tracker: str | Any = "pgo", covariance_features: bool = False,
                  seed: int | None = None, finetune_every: int = 0, buffer_size: int = 64,
-                 **tracker_kwargs: Any) -> None:
+                 range_bias: float | str | None = "calibrate", **tracker_kwargs: Any) -> None:
         super().__init__(env)
+        _check_range_bias(range_bias)
+        self.range_bias: float | None = None
         if isinstance(tracker, str):
             self.tracker_name = tracker
+            tracker_kwargs = _with_bias(tracker, tracker_kwargs, range_bias, env)
+            self.range_bias = tracker_kwargs.get("bias")
             self.tracker = get_tracker(tracker, **tracker_kwargs)
         else:
             if tracker_kwargs:

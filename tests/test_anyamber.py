@@ -283,3 +283,68 @@ def test_egat_gate_keeps_the_input_of_robots_corrected_beyond_the_gate(anchored)
     np.testing.assert_allclose(ungated[0, :2], pose[0, :2])
     with pytest.raises(ValueError, match="egat_gate"):
         AnyAmberOptions(egat_gate=0.0)
+
+
+def test_fused_prior_equals_the_kalman_update(anchored):
+    """``fuse_prior`` (information form) against the Kalman update of the propagated prior
+    N(mu, P) (correlated) by EGAT's taken coordinates as a measurement z = H x + N(0, R):
+    mu + K (z - H mu), (I - K H) P with K = P H^T (H P H^T + R)^-1; an untaken coordinate
+    keeps the prior, a very uncertain EGAT leaves it unchanged."""
+    from amber_loc.problem import REF_MAP, build_problem
+    from amber_loc.trackers.anyamber import egat_taken, fuse_prior
+    frame, truth = anchored.frame(5), anchored.truth(5)
+    mu = np.column_stack([truth.position, truth.yaw])
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(mu.shape[0], 4, 4)) * 0.1
+    cov = a @ np.swapaxes(a, 1, 2) + np.diag([0.2, 0.2, 0.2, 0.3])
+    prob = build_problem(frame, ref=REF_MAP, association=None, prior=mu, prior_cov=cov)
+    pose = prob.prior + rng.normal(size=mu.shape) * 0.2
+    var = rng.uniform(0.01, 0.1, size=mu.shape)
+    mean, fused = fuse_prior(prob, prob, pose, var, floor=1e-3)
+    taken = egat_taken(prob, pose)
+    assert taken.any() and not taken.all()  # single tag, no association: yaw unseen
+    for b in range(mu.shape[0]):
+        h = np.eye(4)[taken[b]]
+        p = prob.prior_cov[b]
+        k = p @ h.T @ np.linalg.inv(h @ p @ h.T + np.diag(var[b][taken[b]]))
+        np.testing.assert_allclose(mean[b], prob.prior[b] + k @ (pose[b] - prob.prior[b])[taken[b]],
+                                   atol=1e-6)
+        np.testing.assert_allclose(fused[b], (np.eye(4) - k @ h) @ p, atol=1e-6)
+    loose, loose_cov = fuse_prior(prob, prob, pose, np.full_like(var, 1e9), floor=1e-3)
+    np.testing.assert_allclose(loose, prob.prior, atol=1e-6)
+    np.testing.assert_allclose(loose_cov, prob.prior_cov, atol=1e-6)
+
+
+def test_fused_prior_skips_less_certain_coordinates_and_gated_robots(anchored):
+    """EGAT is fused only where its variance is below the prior's, and a robot whose EGAT
+    output lies far outside the innovation covariance is not fused at all."""
+    from amber_loc.problem import REF_MAP, build_problem
+    from amber_loc.trackers.anyamber import fuse_prior
+    frame, truth = anchored.frame(5), anchored.truth(5)
+    mu = np.column_stack([truth.position, truth.yaw])
+    cov = np.tile(np.diag([0.04, 0.04, 0.04, 0.3]), (mu.shape[0], 1, 1))
+    prob = build_problem(frame, ref=REF_MAP, association=None, prior=mu, prior_cov=cov)
+    pose = prob.prior + 0.1
+    var = np.tile([0.01, 0.09, 0.01, 0.01], (mu.shape[0], 1))  # y: less certain than prior
+    mean, _ = fuse_prior(prob, prob, pose, var, floor=1e-3)
+    np.testing.assert_allclose(mean[:, 1], prob.prior[:, 1])  # y untouched
+    np.testing.assert_allclose(mean[:, 0], prob.prior[:, 0] + 0.1 * 0.04 / 0.05)
+    far = pose.copy()
+    far[0, :3] += 2.0  # 2 m with 0.1 m sigmas on both sides
+    mean, _ = fuse_prior(prob, prob, far, var, floor=1e-3)
+    np.testing.assert_allclose(mean[0], prob.prior[0])
+    np.testing.assert_allclose(mean[1:, 0], prob.prior[1:, 0] + 0.08)
+
+
+def test_map_fused_fuses_in_map_views_only(torch_one_thread, seq, anchored, model):
+    """``rpgo_prior="map-fused"`` tracks exactly as ``"egat"`` on robot-frame views (no
+    anchors) and as ``"fused"`` on map-frame views, and the two differ there."""
+    def run(data, mode):
+        t = AnyAmberTracker(model, AnyAmberOptions(rpgo_prior=mode))
+        return np.stack([t.update(data.frame(k)).poses for k in range(15)])
+    np.testing.assert_allclose(run(seq, "map-fused"), run(seq, "egat"), atol=1e-9)
+    fused = run(anchored, "fused")
+    np.testing.assert_allclose(run(anchored, "map-fused"), fused, atol=1e-9)
+    assert np.abs(fused - run(anchored, "egat")).max() > 1e-4
+    with pytest.raises(ValueError, match="rpgo_prior"):
+        AnyAmberOptions(rpgo_prior="both")

@@ -149,33 +149,72 @@ def test_multilateration_without_redundancy_rejects_a_fit_that_misses_a_range():
     assert robust_multilaterate(anchors, r, None, 0.5, rng) is None
 
 
-def _odometry_frame(velocity, valid=True):
+def _odometry_frame(velocity, valid=True, yaw_rate=0.0):
     """A stand-in frame with only the odometry a heading check reads."""
     from types import SimpleNamespace
     v = np.atleast_2d(np.asarray(velocity, float))
     odo = SimpleNamespace(velocity=np.column_stack([v, np.zeros(len(v))]),
-                          valid=np.full(len(v), valid))
+                          valid=np.full(len(v), valid), yaw_rate=np.full(len(v), yaw_rate))
     return SimpleNamespace(odometry=odo)
 
 
-@pytest.mark.parametrize("true_err_deg", [-150.0, -60.0, 70.0, 179.0])
-def test_motion_heading_check_returns_the_heading_error(true_err_deg):
-    """A robot driving straight along +x at 0.5 m/s whose estimated heading is off by
-    ``true_err_deg``: once it has travelled ``min_travel`` the check returns minus that error;
-    an error under ``max_error`` is left alone."""
+def _drive(check, err_of_step, steps, yaw_rate=0.0, speed=0.5, dt=0.1, noise=0.0, seed=0):
+    """A robot at 0.5 m/s (body +x) starting at heading 0 and turning at ``yaw_rate``; the
+    estimate follows the true position (plus ``noise``) with heading truth + err_of_step(k).
+    Returns (step, correction + estimate error) of every correction the check returned: 0
+    means the correction lands on the true heading."""
+    rng = np.random.default_rng(seed)
+    x, yaw, out = np.zeros(2), 0.0, []
+    for k in range(steps):
+        err = err_of_step(k)
+        pose = np.array([[*(x + noise * rng.standard_normal(2)), 0.0, yaw + err]])
+        turn = check.update(pose, _odometry_frame([[speed, 0.0]], yaw_rate=yaw_rate), dt)
+        if np.isfinite(turn[0]):
+            out.append((k, float(np.angle(np.exp(1j * (turn[0] + err))))))
+        x = x + dt * speed * np.array([np.cos(yaw), np.sin(yaw)])
+        yaw += dt * yaw_rate
+    return out
+
+
+@pytest.mark.parametrize("true_err_deg", [-150.0, -60.0, 25.0, 179.0])
+@pytest.mark.parametrize("yaw_rate", [0.0, 0.6])
+def test_motion_heading_check_returns_the_heading_error(true_err_deg, yaw_rate):
+    """A robot whose estimated heading is off by ``true_err_deg`` (straight or on an arc):
+    the first judgment (unconfirmed heading: after ``unsure_travel``) returns minus that
+    error, also with 3 cm position noise."""
     from amber_loc.trackers.heading import MotionHeadingCheck
-    for err, expect in ((np.radians(true_err_deg), True), (np.radians(20.0), False)):
-        check = MotionHeadingCheck(min_travel=0.5)
-        pose = np.array([[0.0, 0.0, 0.0, err]])
-        turns = []
-        for _ in range(20):
-            turns.append(check.update(pose.copy(), _odometry_frame([[0.5, 0.0]]), 0.1))
-            pose[0, 0] += 0.05  # the estimate follows the ranges: truly along +x
-        found = np.concatenate(turns)
-        found = found[np.isfinite(found)]
-        assert (found.size > 0) == expect
+    for noise in (0.0, 0.03):
+        check = MotionHeadingCheck()
+        fixes = _drive(check, lambda k: np.radians(true_err_deg), 12, yaw_rate, noise=noise)
+        assert fixes, "no correction"
+        k, residual = fixes[0]
+        assert k * 0.05 <= check.unsure_travel + 0.06
+        assert abs(residual) < (1e-6 if noise == 0 else np.radians(8.0)), np.degrees(residual)
+
+
+def test_motion_heading_check_leaves_a_confirmed_heading_within_max_error():
+    """Once a fit confirmed the heading, an error below ``max_error`` is left alone and one
+    above it is corrected after ``min_travel``; an unconfirmed heading is corrected above the
+    tighter ``unsure_error``."""
+    from amber_loc.trackers.heading import MotionHeadingCheck
+    small, large = np.radians(15.0), np.radians(40.0)
+    for err, expect in ((small, False), (large, True)):
+        check = MotionHeadingCheck()
+        fixes = _drive(check, lambda k, e=err: 0.0 if k < 8 else e, 30)
+        assert bool(fixes) == expect, (np.degrees(err), fixes)
         if expect:
-            np.testing.assert_allclose(np.angle(np.exp(1j * (found[0] + err))), 0.0, atol=0.05)
+            k, residual = fixes[0]
+            assert k >= 15 and abs(residual) < 1e-6  # the next window, judged at 0.5 m
+    assert _drive(MotionHeadingCheck(), lambda k: small, 12), "unconfirmed: 15 deg is fixed"
+
+
+def test_motion_heading_check_ignores_the_estimate_turning_inside_a_window():
+    """Odometry is dead-reckoned on its own: an estimated heading that swings inside the window
+    (what a converging filter does) does not bias the fitted heading."""
+    from amber_loc.trackers.heading import MotionHeadingCheck
+    swing = np.radians([170.0, 120.0, 90.0, 60.0, 40.0, 20.0])
+    fixes = _drive(MotionHeadingCheck(), lambda k: swing[min(k, 5)], 12)
+    assert fixes and abs(fixes[0][1]) < 1e-6, fixes
 
 
 def test_heading_check_fixes_a_wrong_heading_in_the_pgo_tracker(anchored_seq):

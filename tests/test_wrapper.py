@@ -201,3 +201,39 @@ def test_online_finetuning_hook_lowers_rmse():
     rmse = [row["rmse_m"] for row in log]
     assert rmse[-1] < 0.1 * rmse[0]
     assert all(b < a for a, b in zip(rmse, rmse[1:]))
+
+
+@pytest.mark.parametrize("bias_mean", [0.15, 0.4])
+def test_range_bias_calibration_finds_the_sensor_offset(bias_mean):
+    """The calibration run's median line-of-sight range error is the configured mean offset
+    (per-pair spread 0.08 m, four episodes of 50 steps)."""
+    from amber_loc.wrappers import calibrate_range_bias
+    cfg = swarm_v0.parallel_env("anchored_lab", uwb={"bias_mean": bias_mean}).cfg
+    assert abs(calibrate_range_bias(cfg) - bias_mean) < 0.04
+
+
+def test_range_bias_reaches_the_named_trackers_and_lowers_the_error():
+    """Named trackers get the calibrated bias unless their options set one; an explicit number
+    or None is passed through; in the anchored lab the calibrated PGO tracker is clearly more
+    accurate than the uncalibrated one on the same episode."""
+    def run(**kw):
+        env = LocalizationWrapper(swarm_v0.parallel_env("anchored_lab", max_steps=60), "pgo",
+                                  seed=0, **kw)
+        obs, _ = env.reset(seed=3)
+        errs = []
+        while env.agents:
+            obs, _, _, _, infos = env.step(scripted_actions(env.unwrapped.cfg, obs))
+            errs.append(np.nanmean([i["loc_error_m"] for i in infos.values()]))
+        return env, float(np.mean(errs[20:]))
+    cal, err_cal = run()
+    raw, err_raw = run(range_bias=None)
+    assert 0.1 < cal.range_bias < 0.2 and cal.tracker.opt.bias == cal.range_bias
+    assert raw.range_bias is None and raw.tracker.opt.bias == 0.0
+    assert err_cal < 0.7 * err_raw, (err_cal, err_raw)
+    env = swarm_v0.parallel_env("anchored_lab")
+    assert LocalizationWrapper(env, "ekf", range_bias=0.3).tracker.opt.bias == 0.3
+    assert LocalizationWrapper(env, "pgo", bias=0.05).tracker.opt.bias == 0.05
+    assert LocalizationWrapper(env, "oracle").range_bias is None
+    for bad in ("auto", float("nan"), True):
+        with pytest.raises(ValueError, match="range_bias"):
+            LocalizationWrapper(env, "pgo", range_bias=bad)

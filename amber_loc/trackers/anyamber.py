@@ -22,7 +22,9 @@ batched call per stage:
    (:func:`~amber_loc.nn.egat_graph.graphs_from_problems`): corrections to the prior poses and
    their variances, taken only on coordinates the frame observes (:func:`keep_unobservable`).
 6. **RPGO**: LM from the EGAT poses with the EGAT poses as a prior weighted by the EGAT
-   variances, plus the observations; its poses and marginal covariances are the estimate.
+   variances (in map-frame views by default fused with the propagated prior of step 1,
+   ``rpgo_prior``, :func:`fuse_prior`), plus the observations; its poses and marginal
+   covariances are the estimate.
 
 Stages can be switched off (:data:`ABLATIONS`, the paper's Table III). No NaN leaves
 :meth:`AnyAmberTracker.update`: a non-finite network output falls back to the stage's input, and
@@ -44,12 +46,12 @@ from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from ..model import AnyAmberModel
 from ..nn.egat import graphs_from_problems
-from ..problem import Problem
+from ..problem import REF_MAP, Problem
 from .base import Estimate
 from .pgo import PGOOptions, PGOTracker, single_thread, solve_problems
 
-__all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "keep_unobservable",
-           "update_many"]
+__all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "egat_taken",
+           "fuse_prior", "keep_unobservable", "update_many"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,15 @@ class AnyAmberOptions(Checked):
             GRU vets, no filter lag) or ``"filtered"`` (the paper: the GRU's range and sigma
             replace the raw range). Raw was better on all eight test scenes (README, Table II
             and design alternative (a)) and in the control loop.
+        rpgo_prior: ``"egat"`` (the paper): RPGO's pose prior is EGAT's output with
+            EGAT's variances; ``"fused"``: EGAT's output enters as a measurement of the pose,
+            fused in information form with the odometry-propagated prior (CPGO's input)
+            (:func:`fuse_prior`), so an uncertain EGAT leaves the motion prior in place instead
+            of replacing it by its own loose one; ``"map-fused"``: fused in map-frame views
+            (anchors fix the frame, and the motion prior is as good as odometry), EGAT's in
+            robot-frame views (where the prior carries a view's wrong rotation or mirror image
+            forward and EGAT's replacement lets it escape); the default. Measured in the
+            README (design alternative (d)). Without RPGO the estimate is EGAT's (no fusion).
         pgo: prediction, initialization, association, gating, divergence
             (:class:`~amber_loc.trackers.pgo.PGOOptions`).
     """
@@ -94,6 +105,7 @@ class AnyAmberOptions(Checked):
     raw_gate: float = num(3.0, 0.0, lo_open=True)
     egat_observed_only: bool = True
     egat_gate: float | None = None
+    rpgo_prior: str = choice("map-fused", "egat", "fused", "map-fused")
     pgo: PGOOptions = field(default_factory=PGOOptions)
 
     def _check(self) -> None:
@@ -126,6 +138,20 @@ ABLATIONS: dict[str, dict[str, bool]] = {  # paper Table III rows
 }
 
 
+def egat_taken(prob: Problem, pose: np.ndarray, enabled: bool = True,
+               gate: float | None = None) -> np.ndarray:
+    """(B, 4) bool: the coordinates of EGAT's poses ``pose`` (B, 4) that RPGO's prior takes
+    (see :func:`keep_unobservable`)."""
+    obs = prob.observable.astype(bool) if enabled else np.ones(pose.shape, bool)
+    if gate is not None:
+        var_in = np.diagonal(prob.prior_cov, axis1=1, axis2=2)
+        d = pose - prob.prior
+        d[:, 3] = np.angle(np.exp(1j * d[:, 3]))
+        far = (np.abs(d) > gate * np.sqrt(np.maximum(var_in, 1e-12))) & obs
+        obs = obs & ~far.any(1, keepdims=True)
+    return obs
+
+
 def keep_unobservable(prob: Problem, pose: np.ndarray, var: np.ndarray, floor: float,
                       enabled: bool = True, gate: float | None = None
                       ) -> tuple[np.ndarray, np.ndarray]:
@@ -137,17 +163,65 @@ def keep_unobservable(prob: Problem, pose: np.ndarray, var: np.ndarray, floor: f
     headings more than 30 deg off in 32 % of robot-frames without this, 14 % with it).
     ``enabled=False`` takes EGAT's output on every coordinate. With ``gate``, a robot whose
     correction exceeds ``gate`` input sigmas on some coordinate keeps its input entirely."""
-    obs = prob.observable.astype(bool) if enabled else np.ones(pose.shape, bool)
+    obs = egat_taken(prob, pose, enabled, gate)
     var_in = np.diagonal(prob.prior_cov, axis1=1, axis2=2)
-    if gate is not None:
-        d = pose - prob.prior
-        d[:, 3] = np.angle(np.exp(1j * d[:, 3]))
-        far = (np.abs(d) > gate * np.sqrt(np.maximum(var_in, 1e-12))) & obs
-        obs = obs & ~far.any(1, keepdims=True)
     cov = np.zeros((pose.shape[0], 4, 4))
     idx = np.arange(4)
     cov[:, idx, idx] = np.where(obs, np.maximum(var, floor), var_in)
     return np.where(obs, pose, prob.prior), cov
+
+
+def fuse_prior(prob: Problem, prior: Problem, pose: np.ndarray, var: np.ndarray, floor: float,
+               enabled: bool = True, gate: float | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    r"""RPGO's prior with ``rpgo_prior="fused"``: the propagated prior of ``prior`` (CPGO's input
+    problem; poses (B, 4), covariances (B, 4, 4)) times EGAT's estimate ``pose`` (B, 4) with
+    variances ``var`` (B, 4) (at least ``floor``) on the coordinates ``m`` that
+    :func:`keep_unobservable` would take from EGAT (``prob`` is EGAT's input problem), where
+    EGAT's variance is below the prior's and whose robot passes the Kalman innovation gate
+    (chi-square 0.999): EGAT sees the same measurements as the prior's last update, so its
+    output is not an independent measurement; fused on every coordinate each frame, a small
+    EGAT bias on a weakly observed coordinate (a ground robot's height in the tunnel) adds up
+    over frames (tunnel-drive 0.34 -> 0.90 m in development). In information form:
+
+    .. math::
+        \Lambda = \Sigma_p^{-1} + \operatorname{diag}(m / \sigma_e^2), \qquad
+        \mu = \mu_p + \Lambda^{-1} \operatorname{diag}(m / \sigma_e^2)\,(\mu_e - \mu_p)
+
+    (yaw differences wrapped). Returns the mean (B, 4) and
+    covariance :math:`\Lambda^{-1}` (B, 4, 4)."""
+    taken = egat_taken(prob, pose, enabled, gate)
+    mu_p = np.asarray(prior.prior, float)
+    cov_p = np.asarray(prior.prior_cov, float) + 1e-9 * np.eye(4)
+    d = np.where(taken, pose, mu_p) - mu_p
+    d[:, 3] = np.angle(np.exp(1j * d[:, 3]))
+    r = np.maximum(var, floor)
+    taken &= r < np.diagonal(cov_p, axis1=1, axis2=2)  # only where EGAT knows more
+    taken &= ~_innovation_outlier(d, cov_p, r, taken)[:, None]
+    info_e = np.where(taken, 1.0 / r, 0.0)
+    lam = np.linalg.inv(cov_p) + info_e[:, :, None] * np.eye(4)
+    cov = np.linalg.inv(lam)
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    mean = mu_p + np.einsum("bij,bj->bi", cov, info_e * d)
+    mean[:, 3] = np.angle(np.exp(1j * mean[:, 3]))
+    return mean, cov
+
+
+FUSE_CHI2 = (0.0, 10.83, 13.82, 16.27, 18.47)  # chi-square 0.999 quantiles, 0-4 dof
+
+
+def _innovation_outlier(d: np.ndarray, cov_p: np.ndarray, r: np.ndarray,
+                        taken: np.ndarray) -> np.ndarray:
+    """(B,) robots whose EGAT innovation ``d`` (B, 4) on the ``taken`` coordinates is beyond
+    the 0.999 chi-square gate of its covariance :math:`H P H^T + R` (the Kalman filter's
+    outlier test): a confident EGAT output the motion prior cannot explain is not fused."""
+    out = np.zeros(d.shape[0], bool)
+    for b in np.flatnonzero(taken.any(1)):
+        t = taken[b]
+        s = cov_p[b][np.ix_(t, t)] + np.diag(r[b][t])
+        nu = d[b][t]
+        out[b] = float(nu @ np.linalg.solve(s, nu)) > FUSE_CHI2[int(t.sum())]
+    return out
 
 
 def egat_forward(model: AnyAmberModel, problems: list[Problem]) -> tuple[list[torch.Tensor],
@@ -219,18 +293,25 @@ class AnyAmberTracker(PGOTracker):
             return value, sigma, 0.0  # the GRU's ranges carry no bias to subtract
         return self._gated(frame, value, sigma), sigma, 0.0
 
-    def _egat(self, problems: list[Problem]) -> list[Problem]:
-        """Problems whose prior is EGAT's output (falls back to the input where not finite)."""
+    def _egat(self, problems: list[Problem], propagated: list[Problem]) -> list[Problem]:
+        """Problems whose prior is EGAT's output, or with ``rpgo_prior="fused"`` EGAT fused
+        with the ``propagated`` problems' priors (falls back to the input where not finite)."""
         with torch.inference_mode():
             poses, var = egat_forward(self.model, self._egat_inputs(problems))
         out = []
-        for prob, pt, st in zip(problems, poses, var):
+        a = self.aopt
+        for prob, pre, pt, st in zip(problems, propagated, poses, var):
             p, s = pt.double().numpy(), st.double().numpy()
             if not (np.isfinite(p).all() and np.isfinite(s).all()) or prob.range_i.size == 0:
                 out.append(prob)  # no range: nothing fixes the scale EGAT corrects against
                 continue
-            prior, cov = keep_unobservable(prob, p, s, self.aopt.egat_var_floor,
-                                           self.aopt.egat_observed_only, self.aopt.egat_gate)
+            if a.rpgo and (a.rpgo_prior == "fused"
+                           or (a.rpgo_prior == "map-fused" and prob.ref == REF_MAP)):
+                prior, cov = fuse_prior(prob, pre, p, s, a.egat_var_floor, a.egat_observed_only,
+                                        a.egat_gate)
+            else:
+                prior, cov = keep_unobservable(prob, p, s, a.egat_var_floor,
+                                               a.egat_observed_only, a.egat_gate)
             out.append(replace(prob, prior=prior, prior_cov=cov))
         return out
 
@@ -290,7 +371,7 @@ class AnyAmberTracker(PGOTracker):
             t0 = self._timed("gru" if a.gru else "ranges", t0)
             problems = self._problems(frame, truth, values, sigma)
             t0 = self._timed("problem", t0)
-            res = None
+            res, propagated = None, problems
             if a.cpgo:
                 res = self._solve(problems, a.cpgo_iterations, bias)
                 problems = self._from_state(problems)
@@ -298,7 +379,7 @@ class AnyAmberTracker(PGOTracker):
             if self.record:
                 self.recorded = problems
             if a.egat:
-                problems = self._egat(problems)
+                problems = self._egat(problems, propagated)
                 t0 = self._timed("egat", t0)
             if a.rpgo:
                 res = self._solve(problems, a.rpgo_iterations, bias)
@@ -348,12 +429,13 @@ def update_many(trackers: list[AnyAmberTracker],
             values, sigma, bias = t._ranges(f)
             problems.append(t._problems(f, None, values, sigma))
         res: list = [None] * len(trackers)
+        propagated = [q for p in problems for q in p]
         if a.cpgo:
             res = _solve_many(trackers, problems, a.cpgo_iterations, bias)
             problems = [t._from_state(p) for t, p in zip(trackers, problems)]
         if a.egat:
             counts = [len(p) for p in problems]
-            flat = first._egat([q for p in problems for q in p])
+            flat = first._egat([q for p in problems for q in p], propagated)
             cuts = np.cumsum([0, *counts])
             problems = [flat[cuts[k]:cuts[k + 1]] for k in range(len(trackers))]
         if a.rpgo:

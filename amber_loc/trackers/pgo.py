@@ -325,7 +325,9 @@ class PGOTracker:
 
     def _check_headings(self, frame: MeasurementFrame, dt: float) -> None:
         """Map-frame views with ``heading_check``: headings that disagree with the direction
-        the robot actually moved (:class:`~.heading.MotionHeadingCheck`) are turned by the
+        the robot actually moved (:class:`~.heading.MotionHeadingCheck`: a fit of the estimated
+        track to dead-reckoned odometry; > 10 deg after 0.25 m while a robot's heading is not
+        yet confirmed by such a fit, > 20 deg after 0.5 m once it is) are turned by the
         mismatch, their variance reset to 0.1 rad^2 and their correlations dropped."""
         for v, ref in enumerate(self.refs):
             if ref != REF_MAP or not self.opt.heading_check:
@@ -378,6 +380,8 @@ class PGOTracker:
             self.poses[v][i] = [*fix[0][:3], yaw]
         self.cov[v][i] = np.diag([s_pos ** 2] * 3 + [s_yaw ** 2])
         self._lost[v, i] = 0
+        if v in self._headings:  # the position jumped: the motion window starts again
+            self._headings[v].restart(self.poses[v], np.array([i]))
 
     def _problems(self, frame: MeasurementFrame, truth: GroundTruth | None,
                   values: np.ndarray | list[np.ndarray] | None,

@@ -1,6 +1,7 @@
 # Formation, 4 robots, the anchored lab (cluttered_lab plus four wall anchors), the shipped
 # AnyAmber tracker in the loop with GRU-vetted raw ranges (range_mode raw: no filter lag, which
-# the controller feels; measured with the oracle policy: success 0.6 raw vs 0.3 filtered).
+# the controller feels; measured with the oracle policy, session 5: success 0.75 raw vs 0.55
+# filtered) and the wrapper's calibrated range bias.
 # Starts from the oracle policy and keeps training on every robot's own AnyAmber estimate, with
 # a small learning rate (3e-4 x 10 epochs degraded the policy in the loop: success 0.75 -> 0.46).
 name: formation_4_anyamber_lab
