@@ -75,7 +75,10 @@ def _blank(frame):
                    bearings=replace(b, valid=np.zeros_like(b.valid)))
 
 
-def test_no_nan_for_degenerate_frames(torch_one_thread, seq, model):
+@pytest.mark.parametrize("data", ["seq", "anchored"])
+def test_no_nan_for_degenerate_frames(torch_one_thread, data, model, request):
+    """Robot-frame views (no anchors) and map-frame views (the fused RPGO prior)."""
+    seq = request.getfixturevalue(data)
     rng = np.random.default_rng(0)
     tr = AnyAmberTracker(model)
     tr.reset()

@@ -210,6 +210,8 @@ def test_range_bias_calibration_finds_the_sensor_offset(bias_mean):
     from amber_loc.wrappers import calibrate_range_bias
     cfg = swarm_v0.parallel_env("anchored_lab", uwb={"bias_mean": bias_mean}).cfg
     assert abs(calibrate_range_bias(cfg) - bias_mean) < 0.04
+    silent = swarm_v0.parallel_env("anchored_lab", uwb={"enabled": False}).cfg
+    assert calibrate_range_bias(silent) == 0.0  # no range to calibrate on
 
 
 def test_range_bias_reaches_the_named_trackers_and_lowers_the_error():
