@@ -129,3 +129,58 @@ def test_matcher_association_plugs_into_the_tracker(lab_seq):
         np.testing.assert_allclose(ea.poses, eb.poses)
     with pytest.raises(ValueError, match="association='bogus'.*handcraft"):
         PGOOptions(association="bogus")
+
+
+def _bearing_frame(azimuths_deg, n_robots):
+    """A stand-in frame: robot 0 detects the given azimuths (the others detect nothing)."""
+    from types import SimpleNamespace
+    k = max(len(azimuths_deg), 1)
+    vec = np.zeros((n_robots, k, 3))
+    valid = np.zeros((n_robots, k), bool)
+    a = np.radians(np.asarray(azimuths_deg, float))
+    vec[0, :a.size] = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
+    valid[0, :a.size] = True
+    return SimpleNamespace(bearings=SimpleNamespace(vectors=vec, valid=valid))
+
+
+def test_rotation_vote_undoes_a_turned_view_and_rotate_view_is_exact():
+    """Robots seen by the reference at 20 / 75 / -40 deg, the view turned by +12 deg: the
+    vote returns -12 deg; one detection or no better turn gives 0; turning there and back is
+    the identity, the reference stays put and covariance traces are kept."""
+    from amber_loc.trackers.init import pick_turn, rotate_view, rotation_scores
+    true_az = np.radians([20.0, 75.0, -40.0])
+    poses = np.zeros((4, 4))
+    poses[1:, 0], poses[1:, 1] = 2.0 * np.cos(true_az), 2.0 * np.sin(true_az)
+    poses[1:, 3] = [0.3, -1.0, 2.0]
+    cov = np.tile(np.diag([0.04, 0.01, 0.02, 0.1]), (4, 1, 1))
+    turned, turned_cov = rotate_view(poses, cov, 0, np.radians(12.0))
+    frame = _bearing_frame([20.0, 75.0, -40.0], 4)
+    theta = pick_turn(rotation_scores(turned, frame, 0))
+    assert -15.01 <= np.degrees(theta) <= -8.99, np.degrees(theta)
+    assert pick_turn(rotation_scores(poses, frame, 0)) == 0.0  # already right
+    assert pick_turn(rotation_scores(turned, _bearing_frame([20.0], 4), 0)) == 0.0
+    back, back_cov = rotate_view(turned, turned_cov, 0, np.radians(-12.0))
+    np.testing.assert_allclose(back, poses, atol=1e-12)
+    np.testing.assert_allclose(back_cov, cov, atol=1e-12)
+    np.testing.assert_allclose(turned[0], poses[0])
+    np.testing.assert_allclose(np.trace(turned_cov, axis1=1, axis2=2),
+                               np.trace(cov, axis1=1, axis2=2))
+
+
+def test_bearing_warmup_fixes_the_symmetric_ring_start():
+    """sim-spiral (six two-tag robots in a ring, anonymous bearings, no anchors): the
+    bearing-free warm-up and the reference's rotation vote (``warmup_frames``) beat
+    associating from the first frame; bearings stay unassociated during the warm-up."""
+    case = scene_case("sim-spiral", 80)
+    cal = calibrate(case.finetune)
+    def rmse(w):
+        return frame_errors(run_tracker(PGOTracker(PGOOptions(bias=cal.bias, warmup_frames=w)),
+                                        case.test), case.test).rmse
+    with_warmup, without = rmse(5), rmse(0)
+    assert with_warmup < 0.9 * without, (with_warmup, without)  # 1.66 vs 1.92 m
+    t = PGOTracker(PGOOptions(bias=cal.bias))
+    t.update(case.test.frame(0))
+    assert t._association(case.test.frame(1), 0, None) is None
+    for k in range(1, 7):
+        t.update(case.test.frame(k))
+    assert t._association(case.test.frame(7), 0, None) is not None

@@ -21,7 +21,8 @@ from ..problem import REF_MAP, to_reference
 from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
 
 __all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "pair_ranges",
-           "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts"]
+           "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts", "rotation_scores",
+           "pick_turn", "rotate_view", "TURNS"]
 
 
 def locate_robots(frame: MeasurementFrame, robots, rng: np.random.Generator,
@@ -280,6 +281,51 @@ def yaw_vote(poses: np.ndarray, frame: MeasurementFrame, j: int,
     score = (np.abs(err).min(2) < tol).sum(1)
     k = int(score[:-1].argmax())
     return float(np.angle(np.exp(1j * cand[k]))), int(score[k]), int(score[-1])
+
+
+TURNS = np.radians(np.arange(-60.0, 60.5, 1.0))
+"""Rotations about a robot-frame view's reference that :func:`rotation_scores` tries."""
+
+
+def rotation_scores(poses: np.ndarray, frame: MeasurementFrame, ref: int,
+                    tol: float = np.radians(3.0)) -> np.ndarray:
+    """(len(TURNS),) for each rotation of :data:`TURNS` about robot-frame view ``ref``'s
+    origin, how many of the reference's own detections lie within ``tol`` in azimuth of some
+    other robot of ``poses`` (N, 4)."""
+    b = frame.bearings
+    az = np.arctan2(b.vectors[ref, :, 1], b.vectors[ref, :, 0])[b.valid[ref]]
+    if az.size == 0 or poses.shape[0] < 2:
+        return np.zeros(TURNS.size)
+    d = np.delete(poses[:, :2], ref, axis=0)
+    pred = np.arctan2(d[:, 1], d[:, 0])  # (N-1,)
+    err = np.angle(np.exp(1j * (az[None, :, None] - pred[None, None, :] - TURNS[:, None, None])))
+    return (np.abs(err).min(2) < tol).sum(1).astype(float)
+
+
+def pick_turn(score: np.ndarray, min_count: float = 2.0) -> float:
+    """The rotation of :data:`TURNS` with the highest (accumulated) ``score``; 0 unless it
+    reaches ``min_count`` and beats no rotation (ties: the smallest turn, which within the
+    ``tol`` band is up to ``tol`` short of the centre)."""
+    best = score.max(initial=0.0)
+    if best < min_count or best <= score[np.argmin(np.abs(TURNS))]:
+        return 0.0
+    cand = TURNS[score == best]  # ties: the smallest turn (a ring's mirror plateaus lie far)
+    return float(cand[np.argmin(np.abs(cand))])
+
+
+def rotate_view(poses: np.ndarray, cov: np.ndarray, ref: int,
+                theta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Robot-frame view ``ref``'s poses (N, 4) and covariances (N, 4, 4) turned by ``theta``
+    about its origin (positions and headings of every robot but the reference)."""
+    c, s = np.cos(theta), np.sin(theta)
+    rot = np.eye(4)
+    rot[:2, :2] = [[c, -s], [s, c]]
+    out, cov_out = poses.copy(), cov.copy()
+    others = np.arange(poses.shape[0]) != ref
+    out[others, :2] = poses[others, :2] @ rot[:2, :2].T
+    out[others, 3] = np.angle(np.exp(1j * (poses[others, 3] + theta)))
+    cov_out[others] = rot @ cov[others] @ rot.T
+    return out, cov_out
 
 
 def explained_counts(poses: np.ndarray, frame: MeasurementFrame,

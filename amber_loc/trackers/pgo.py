@@ -61,14 +61,18 @@ from ..problem import REF_MAP, ProblemBatch, batch_problems, build_problem, to_r
 from .base import UNKNOWN_VAR, Estimate, sanitize
 from .heading import MotionHeadingCheck
 from .init import (
+    TURNS,
     explained_counts,
     init_map_poses,
     init_relative_poses,
     locate_robots,
     mirror_ambiguous,
+    pick_turn,
     propagate,
     resolve_mirror,
     resolve_rotation,
+    rotate_view,
+    rotation_scores,
     yaw_vote,
 )
 
@@ -117,6 +121,7 @@ class PGOOptions(Checked):
     heading_check: bool = True
     view_consensus: bool = True
     revote_margin: int | None = 2
+    warmup_frames: int = num(5, 0, integer=True)
 
     def _check(self) -> None:
         if self.gate_sigma is not None and not self.gate_sigma > 0:
@@ -249,6 +254,8 @@ class PGOTracker:
         self._matchers: dict[int, object] = {}  # per view, for matcher-method associations
         self._lost = np.zeros((0, 0), np.int64)  # per view and robot: frames gated out in a row
         self._cost_ema = np.zeros(0)  # per view: running mean of the solve cost
+        self._age = np.zeros(0, np.int64)  # per view: frames since it (re)started
+        self._turn_score = np.zeros((0, TURNS.size))  # per view: warm-up rotation votes
         self._headings: dict[int, MotionHeadingCheck] = {}  # per map-frame view
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
@@ -264,6 +271,40 @@ class PGOTracker:
         res = self._solve(problems)
         return Estimate(frame.time, refs.copy(), *res, {"association": self.opt.association})
 
+    def _warming(self, frame: MeasurementFrame, v: int) -> bool:
+        """A :meth:`_ring_view` in its first ``warmup_frames`` frames: its bearings are not
+        associated yet. Matched on the rough first estimate, anonymous detections turn the
+        headings the tag ranges are still settling (sim-spiral: 35-50 deg off with them, 6-20
+        without; development measurement)."""
+        return self._ring_view(frame, v) and self._age[v] < self.opt.warmup_frames
+
+    def _ring_view(self, frame: MeasurementFrame, v: int) -> bool:
+        """A robot-frame view whose robots carry collinear tags (``mirror_ambiguous``: two tags,
+        say), so ranges fix a robot's heading and the view's rotation only weakly, and whose
+        bearings are anonymous: the views the warm-up is for."""
+        return (self.refs[v] != REF_MAP and self.opt.association != "truth"
+                and mirror_ambiguous(frame.layout.tag_offsets))
+
+    def _end_warmup(self, frame: MeasurementFrame) -> None:
+        """:meth:`_ring_view` views in their warm-up collect, every frame, how well each
+        rotation about the reference (:data:`~.init.TURNS`) explains the reference's own
+        detections (:func:`~.init.rotation_scores`); at its end the view turns by the best
+        (:func:`~.init.pick_turn`). Rotating a whole view about its reference changes no
+        other observer's relative bearings, so only the reference's detections (and its tag
+        pair) see that rotation, which the initialization leaves 10-30 deg off on sim-spiral."""
+        k = self.opt.warmup_frames
+        for v, ref in enumerate(self.refs):
+            if not k or not self.alive[v] or not self._ring_view(frame, v):
+                continue
+            if self._age[v] < k:
+                self._turn_score[v] += rotation_scores(self.poses[v], frame, int(ref))
+            elif self._age[v] == k:
+                theta = pick_turn(self._turn_score[v])
+                if theta:
+                    self.poses[v], self.cov[v] = rotate_view(self.poses[v], self.cov[v],
+                                                             int(ref), theta)
+        self._age += 1
+
     def _begin(self, frame: MeasurementFrame) -> np.ndarray:
         """Views of this frame; state resized on a layout change, re-initialized after a gap,
         then predicted (odometry) to the frame time. Returns the view references (V,)."""
@@ -278,6 +319,8 @@ class PGOTracker:
             self._lost = np.zeros((refs.size, n), np.int64)
             self._headings = {}
             self._cost_ema = np.zeros(refs.size)
+            self._age = np.zeros(refs.size, np.int64)
+            self._turn_score = np.zeros((refs.size, TURNS.size))
         dt = 0.0 if self.t_prev is None else frame.time - self.t_prev
         self.t_prev = frame.time
         if dt > self.opt.reinit_gap or dt < 0:
@@ -286,6 +329,7 @@ class PGOTracker:
         self._predict(frame, dt)
         self._recover_lost(frame)
         self._share_views(frame)
+        self._end_warmup(frame)
         return refs
 
     def _share_views(self, frame: MeasurementFrame) -> None:
@@ -510,11 +554,13 @@ class PGOTracker:
             self.poses[v][ref] = 0.0
             self.cov[v][ref] = 1e-9 * np.eye(4)
         self.alive[v] = True
+        self._age[v] = 0
+        self._turn_score[v] = 0.0
 
     def _association(self, frame: MeasurementFrame, v: int,
                      truth: GroundTruth | None) -> np.ndarray | None:
         mode = self.opt.association
-        if mode == "none":
+        if mode == "none" or (mode != "truth" and self._warming(frame, v)):
             return None
         if mode == "truth":
             if truth is None:
