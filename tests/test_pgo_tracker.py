@@ -169,18 +169,40 @@ def test_rotation_vote_undoes_a_turned_view_and_rotate_view_is_exact():
 
 def test_bearing_warmup_fixes_the_symmetric_ring_start():
     """sim-spiral (six two-tag robots in a ring, anonymous bearings, no anchors): the
-    bearing-free warm-up and the reference's rotation vote (``warmup_frames``) beat
-    associating from the first frame; bearings stay unassociated during the warm-up."""
+    bearing-free warm-up, the reference's rotation vote and the views' agreement
+    (``warmup_frames``) clearly beat associating from the first frame; bearings stay
+    unassociated during the warm-up."""
     case = scene_case("sim-spiral", 80)
     cal = calibrate(case.finetune)
     def rmse(w):
         return frame_errors(run_tracker(PGOTracker(PGOOptions(bias=cal.bias, warmup_frames=w)),
                                         case.test), case.test).rmse
     with_warmup, without = rmse(5), rmse(0)
-    assert with_warmup < 0.9 * without, (with_warmup, without)  # 1.66 vs 1.92 m
+    assert with_warmup < 0.6 * without, (with_warmup, without)  # 0.92 vs 1.92 m
     t = PGOTracker(PGOOptions(bias=cal.bias))
     t.update(case.test.frame(0))
     assert t._association(case.test.frame(1), 0, None) is None
     for k in range(1, 7):
         t.update(case.test.frame(k))
     assert t._association(case.test.frame(7), 0, None) is not None
+
+
+def test_agree_turn_restores_a_view_the_others_contradict():
+    """Four robot-frame views of one layout; view 0 turned by 28 deg about its reference (a
+    vote on the wrong plateau of a ring): the other views, re-expressed in its frame, turn it
+    back to within a degree; an agreeing view is left alone."""
+    from amber_loc.trackers.init import rotate_view
+    from amber_loc.trackers.oracle import truth_in_views
+    world = np.array([[0.0, 0.0, 1.0, 0.3], [1.5, 0.2, 1.0, -1.0], [0.4, 1.6, 1.2, 2.0],
+                      [-1.2, 0.9, 0.8, 0.7]])
+    t = PGOTracker()
+    t.refs = np.arange(4)
+    t.poses = truth_in_views(world, t.refs).copy()
+    t.cov = np.tile(0.01 * np.eye(4), (4, 4, 1, 1))
+    right = t.poses[0].copy()
+    t.poses[0], t.cov[0] = rotate_view(t.poses[0], t.cov[0], 0, np.radians(28.0))
+    t._agree_turn(0, [1, 2, 3])
+    np.testing.assert_allclose(t.poses[0][:, :2], right[:, :2], atol=0.05)
+    before = t.poses[1].copy()
+    t._agree_turn(1, [0, 2, 3])
+    np.testing.assert_allclose(t.poses[1], before)

@@ -176,6 +176,9 @@ CONSENSUS_COS = 0.99
 CONSENSUS_MIN_OWN = 2
 """Detections of a view's own reference that the best view must match before the view is
 taken from it (:meth:`PGOTracker._share_views`)."""
+AGREE_GAIN = 0.3
+"""Metres of mean disagreement a warm-up view must shed to take the other views' rotation
+(:meth:`PGOTracker._agree_turn`)."""
 CONSENSUS_EMA = 0.2
 """Weight of the newest solve in a view's running mean cost (:meth:`PGOTracker._share_views`)."""
 
@@ -293,17 +296,42 @@ class PGOTracker:
         other observer's relative bearings, so only the reference's detections (and its tag
         pair) see that rotation, which the initialization leaves 10-30 deg off on sim-spiral."""
         k = self.opt.warmup_frames
+        ending = []
         for v, ref in enumerate(self.refs):
             if not k or not self.alive[v] or not self._ring_view(frame, v):
                 continue
             if self._age[v] < k:
                 self._turn_score[v] += rotation_scores(self.poses[v], frame, int(ref))
             elif self._age[v] == k:
-                theta = pick_turn(self._turn_score[v])
-                if theta:
-                    self.poses[v], self.cov[v] = rotate_view(self.poses[v], self.cov[v],
-                                                             int(ref), theta)
+                ending.append(v)
+        for v in ending:
+            theta = pick_turn(self._turn_score[v])
+            if theta:
+                self.poses[v], self.cov[v] = rotate_view(self.poses[v], self.cov[v],
+                                                         int(self.refs[v]), theta)
+        for v in ending:  # a view far from where the others put its robots takes their turn
+            self._agree_turn(v, [w for w in ending if w != v])
         self._age += 1
+
+    def _agree_turn(self, v: int, others: list[int]) -> None:
+        """Turn view ``v`` to the rotation about its reference (:data:`~.init.TURNS`) that best
+        matches the ``others`` views' robots re-expressed in its frame (:func:`view_in_frame`),
+        when that lowers the mean disagreement by more than ``AGREE_GAIN`` m: a view whose vote
+        sat on the wrong plateau of a symmetric formation."""
+        if len(others) < 2:
+            return
+        ref = int(self.refs[v])
+        views = np.stack([view_in_frame(self.poses[w], self.cov[w], ref)[0][:, :2]
+                          for w in others])  # (W, N, 2)
+        p = self.poses[v][:, :2]
+        c, s = np.cos(TURNS), np.sin(TURNS)
+        turned = np.stack([c[:, None] * p[:, 0] - s[:, None] * p[:, 1],
+                           s[:, None] * p[:, 0] + c[:, None] * p[:, 1]], -1)  # (T, N, 2)
+        gap = np.linalg.norm(turned[:, None] - views[None], axis=-1).mean((1, 2))  # (T,)
+        best = int(gap.argmin())
+        if gap[np.argmin(np.abs(TURNS))] - gap[best] > AGREE_GAIN:
+            self.poses[v], self.cov[v] = rotate_view(self.poses[v], self.cov[v], ref,
+                                                     float(TURNS[best]))
 
     def _begin(self, frame: MeasurementFrame) -> np.ndarray:
         """Views of this frame; state resized on a layout change, re-initialized after a gap,
