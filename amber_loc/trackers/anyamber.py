@@ -293,9 +293,15 @@ class AnyAmberTracker(PGOTracker):
             return value, sigma, 0.0  # the GRU's ranges carry no bias to subtract
         return self._gated(frame, value, sigma), sigma, 0.0
 
+    def _fuses(self, prob: Problem) -> bool:
+        """RPGO's prior for ``prob`` fuses EGAT with the motion prior (``rpgo_prior``)."""
+        a = self.aopt
+        return a.rpgo and (a.rpgo_prior == "fused"
+                           or (a.rpgo_prior == "map-fused" and prob.ref == REF_MAP))
+
     def _egat(self, problems: list[Problem], propagated: list[Problem]) -> list[Problem]:
-        """Problems whose prior is EGAT's output, or with ``rpgo_prior="fused"`` EGAT fused
-        with the ``propagated`` problems' priors (falls back to the input where not finite)."""
+        """Problems whose prior is EGAT's output, or where :meth:`_fuses`, EGAT fused with the
+        ``propagated`` problems' priors (falls back to the input where not finite)."""
         with torch.inference_mode():
             poses, var = egat_forward(self.model, self._egat_inputs(problems))
         out = []
@@ -305,8 +311,7 @@ class AnyAmberTracker(PGOTracker):
             if not (np.isfinite(p).all() and np.isfinite(s).all()) or prob.range_i.size == 0:
                 out.append(prob)  # no range: nothing fixes the scale EGAT corrects against
                 continue
-            if a.rpgo and (a.rpgo_prior == "fused"
-                           or (a.rpgo_prior == "map-fused" and prob.ref == REF_MAP)):
+            if self._fuses(prob):
                 prior, cov = fuse_prior(prob, pre, p, s, a.egat_var_floor, a.egat_observed_only,
                                         a.egat_gate)
             else:

@@ -22,7 +22,7 @@ from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
 
 __all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "pair_ranges",
            "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts", "rotation_scores",
-           "pick_turn", "rotate_view", "TURNS"]
+           "pick_turn", "rotate_view", "ref_azimuth_errors", "TURNS"]
 
 
 def locate_robots(frame: MeasurementFrame, robots, rng: np.random.Generator,
@@ -194,6 +194,24 @@ def _transform_about_ref(poses: np.ndarray, ang: float, flip: bool,
     return out
 
 
+def ref_azimuth_errors(poses: np.ndarray, frame: MeasurementFrame, ref: int,
+                       turns: np.ndarray, flips: tuple[float, ...] = (1.0,)) -> np.ndarray:
+    """(F, T, D) for each reflection ``flips`` (1: none, -1: about the reference's x-axis)
+    and rotation ``turns`` (rad) of robot-frame view ``ref`` about its origin, the azimuth
+    error (rad) of each of the reference's own D detections to the nearest other robot of
+    ``poses`` (N, 4). D is 0 without detections or other robots."""
+    b = frame.bearings
+    det = np.arctan2(b.vectors[ref, :, 1], b.vectors[ref, :, 0])[b.valid[ref]]  # (D,)
+    d = np.delete(poses[:, :2], ref, axis=0)
+    if d.shape[0] == 0 or det.size == 0:
+        return np.zeros((len(flips), len(turns), 0))
+    az = np.arctan2(d[:, 1], d[:, 0])  # (N-1,)
+    pred = np.asarray(flips)[:, None, None] * az[None, None, :] \
+        + np.asarray(turns)[None, :, None]  # (F, T, N-1)
+    err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
+    return np.abs(err).min(-1)
+
+
 def resolve_rotation(poses: np.ndarray, frame: MeasurementFrame, ref: int,
                      strict: bool = True, cos_match: float = 0.995) -> np.ndarray:
     """Pick the rotation/reflection about the reference that best explains the reference's own
@@ -201,24 +219,16 @@ def resolve_rotation(poses: np.ndarray, frame: MeasurementFrame, ref: int,
     Rotations and reflections about the reference preserve every range, so a local optimizer
     cannot jump between them. With ``strict`` the estimate changes only when a candidate
     explains strictly more detections (and at least two). All candidates (240) at once."""
-    b = frame.bearings
-    vec = b.vectors[ref][b.valid[ref]]
-    if vec.shape[0] == 0:
-        return poses
     tol = float(np.arccos(np.clip(cos_match, -1.0, 1.0)))
-    det = np.arctan2(vec[:, 1], vec[:, 0])  # (D,)
-    others = np.delete(np.arange(poses.shape[0]), ref)
-    az = np.arctan2(poses[others, 1], poses[others, 0])  # (N-1,)
     angles = np.linspace(-np.pi, np.pi, 120, endpoint=False)
-    flips = np.array([1.0, -1.0])
-    pred = flips[:, None, None] * az[None, None, :] + angles[None, :, None]  # (2, A, N-1)
-    err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
-    score = (np.abs(err).min(-1) <= tol).sum(-1)  # (2, A)
-    current = int((np.abs(np.angle(np.exp(1j * (det[:, None] - az[None, :])))).min(-1)
-                   <= tol).sum())
+    err = ref_azimuth_errors(poses, frame, ref, angles, flips=(1.0, -1.0))  # (2, A, D)
+    if err.shape[-1] == 0:
+        return poses
+    score = (err <= tol).sum(-1)  # (2, A)
+    current = int((ref_azimuth_errors(poses, frame, ref, np.zeros(1))[0, 0] <= tol).sum())
     f, k = np.unravel_index(int(score.argmax()), score.shape)
     best = int(score[f, k])
-    if strict and (current == det.size or best <= current or best < 2):
+    if strict and (current == err.shape[-1] or best <= current or best < 2):
         return poses
     return _transform_about_ref(poses, float(angles[k]), bool(f == 1), ref)
 
@@ -292,14 +302,7 @@ def rotation_scores(poses: np.ndarray, frame: MeasurementFrame, ref: int,
     """(len(TURNS),) for each rotation of :data:`TURNS` about robot-frame view ``ref``'s
     origin, how many of the reference's own detections lie within ``tol`` in azimuth of some
     other robot of ``poses`` (N, 4)."""
-    b = frame.bearings
-    az = np.arctan2(b.vectors[ref, :, 1], b.vectors[ref, :, 0])[b.valid[ref]]
-    if az.size == 0 or poses.shape[0] < 2:
-        return np.zeros(TURNS.size)
-    d = np.delete(poses[:, :2], ref, axis=0)
-    pred = np.arctan2(d[:, 1], d[:, 0])  # (N-1,)
-    err = np.angle(np.exp(1j * (az[None, :, None] - pred[None, None, :] - TURNS[:, None, None])))
-    return (np.abs(err).min(2) < tol).sum(1).astype(float)
+    return (ref_azimuth_errors(poses, frame, ref, TURNS)[0] < tol).sum(1).astype(float)
 
 
 def pick_turn(score: np.ndarray, min_count: float = 2.0) -> float:
@@ -320,12 +323,10 @@ def rotate_view(poses: np.ndarray, cov: np.ndarray, ref: int,
     c, s = np.cos(theta), np.sin(theta)
     rot = np.eye(4)
     rot[:2, :2] = [[c, -s], [s, c]]
-    out, cov_out = poses.copy(), cov.copy()
+    cov_out = cov.copy()
     others = np.arange(poses.shape[0]) != ref
-    out[others, :2] = poses[others, :2] @ rot[:2, :2].T
-    out[others, 3] = np.angle(np.exp(1j * (poses[others, 3] + theta)))
     cov_out[others] = rot @ cov[others] @ rot.T
-    return out, cov_out
+    return _transform_about_ref(poses, theta, False, ref), cov_out
 
 
 def explained_counts(poses: np.ndarray, frame: MeasurementFrame,

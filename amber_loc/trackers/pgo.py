@@ -176,11 +176,11 @@ CONSENSUS_COS = 0.99
 CONSENSUS_MIN_OWN = 2
 """Detections of a view's own reference that the best view must match before the view is
 taken from it (:meth:`PGOTracker._share_views`)."""
+CONSENSUS_EMA = 0.2
+"""Weight of the newest solve in a view's running mean cost (:meth:`PGOTracker._share_views`)."""
 AGREE_GAIN = 0.3
 """Metres of mean disagreement a warm-up view must shed to take the other views' rotation
 (:meth:`PGOTracker._agree_turn`)."""
-CONSENSUS_EMA = 0.2
-"""Weight of the newest solve in a view's running mean cost (:meth:`PGOTracker._share_views`)."""
 
 
 def view_in_frame(poses: np.ndarray, cov: np.ndarray, ref: int
@@ -588,7 +588,7 @@ class PGOTracker:
     def _association(self, frame: MeasurementFrame, v: int,
                      truth: GroundTruth | None) -> np.ndarray | None:
         mode = self.opt.association
-        if mode == "none" or (mode != "truth" and self._warming(frame, v)):
+        if mode == "none" or self._warming(frame, v):  # (never with the true association)
             return None
         if mode == "truth":
             if truth is None:
