@@ -114,7 +114,7 @@ class MotionHeadingCheck:
         self.restart(poses, np.flatnonzero(ready | (self.age > self.max_age) | ~odo.valid),
                      unconfirm=False)
         v = np.where(odo.valid[:, None], odo.velocity[:, :2], 0.0)
-        w = np.where(odo.valid, getattr(odo, "yaw_rate", np.zeros(n)), 0.0)
+        w = np.where(odo.valid, odo.yaw_rate, 0.0)
         self.odo += dt * np.exp(1j * self.phi) * (v[:, 0] + 1j * v[:, 1])
         self.phi += dt * w
         self.age += dt
