@@ -5,7 +5,8 @@ counts (e.g. 2 -> 4 -> 8 -> 16) when the success rate of the last ``window`` fin
 of the current stage reaches ``threshold``; the policy object and its weights are untouched and
 the slot count SB3 sees is constant. :class:`ProgressCallback` writes ``curve.csv`` (timesteps,
 wall time, mean episode return, success rate, localization RMSE, robots) once per rollout and
-saves atomic checkpoints every ``checkpoint_every`` timesteps.
+saves atomic checkpoints every ``checkpoint_every`` timesteps. :class:`CriticWarmupCallback`
+trains only the value function for the first timesteps of a run started from a saved policy.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-__all__ = ["CurriculumCallback", "ProgressCallback", "atomic_save"]
+__all__ = ["CriticWarmupCallback", "CurriculumCallback", "ProgressCallback", "atomic_save"]
 
 
 def atomic_save(model: Any, path: str | Path) -> Path:
@@ -154,3 +155,59 @@ class ProgressCallback(BaseCallback):
             w.writeheader()
             w.writerows(self.rows)
         os.replace(tmp, path)
+
+
+def value_parameter_names(policy: Any) -> set[str]:
+    """Names of an SB3 ``ActorCriticPolicy``'s parameters that only the value loss trains
+    (its own features extractor when not shared, the value branch and the value head)."""
+    own = ("value_net.", "mlp_extractor.value_net.", "vf_features_extractor.")
+    return {n for n, _ in policy.named_parameters() if n.startswith(own)}
+
+
+class CriticWarmupCallback(BaseCallback):
+    """Train only the value function for the first ``timesteps`` of a run.
+
+    A run started from a saved policy (``TrainConfig.init_policy``) begins with a value
+    function fitted to another tracker's returns (and reward-normalization statistics that
+    start afresh): its first advantages are noise, and the policy updates on them undo what the
+    saved policy knew. Here every parameter outside :func:`value_parameter_names` (the shared
+    features extractor, the policy branch, the action head and ``log_std``) has
+    ``requires_grad`` off until ``timesteps``, so those PPO updates fit only the critic; then
+    all train. ``timesteps=0`` does nothing.
+    """
+
+    def __init__(self, timesteps: int, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if timesteps < 0:
+            raise ValueError(f"CriticWarmupCallback.timesteps={timesteps!r} must be >= 0")
+        self.timesteps = timesteps
+        self.frozen: list[str] = []
+
+    def _on_training_start(self) -> None:
+        if self.timesteps <= self.num_timesteps:
+            return
+        keep = value_parameter_names(self.model.policy)
+        for name, p in self.model.policy.named_parameters():
+            if name not in keep and p.requires_grad:
+                p.requires_grad_(False)
+                self.frozen.append(name)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        if self.num_timesteps >= self.timesteps:  # every update so far fitted the critic only
+            self._release()
+
+    def _on_training_end(self) -> None:
+        self._release()
+
+    def _release(self) -> None:
+        if not self.frozen:
+            return
+        params = dict(self.model.policy.named_parameters())
+        for name in self.frozen:
+            params[name].requires_grad_(True)
+        if self.verbose:
+            print(f"critic warm-up over at {self.num_timesteps} timesteps", flush=True)
+        self.frozen = []

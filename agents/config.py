@@ -27,10 +27,12 @@ class TrainConfig(Checked):
     """PPO on a swarm scenario with a tracker in the loop; one policy shared by every robot.
 
     ``init_policy`` starts from a saved policy's weights (e.g. fine-tune an oracle policy with
-    a tracker in the loop). ``robots`` is the robot count of each curriculum stage (one entry:
-    no curriculum); the policy sees ``slots`` agent slots throughout (copies x robots, padded
-    dead slots), so ``slots`` must be at least the largest stage. ``neighbours`` is the
-    padded neighbour-slot count the policy sees (the env's ``task.neighbours``).
+    a tracker in the loop); the first ``critic_warmup`` timesteps then train only its value
+    function (:class:`~agents.callbacks.CriticWarmupCallback`). ``robots`` is the robot count
+    of each curriculum stage (one entry: no curriculum); the policy sees ``slots`` agent slots
+    throughout (copies x robots, padded dead slots), so ``slots`` must be at least the
+    largest stage. ``neighbours`` is the padded neighbour-slot count the policy sees (the
+    env's ``task.neighbours``).
     """
 
     name: str = "run"
@@ -63,6 +65,7 @@ class TrainConfig(Checked):
     out_dir: str = "out/train"
     save_path: str | None = None
     init_policy: str | None = None
+    critic_warmup: int = num(0, 0, integer=True)
 
     def _check(self) -> None:
         try:

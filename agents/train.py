@@ -28,7 +28,7 @@ from amber_env import swarm_v0
 from amber_env.atomic import atomic_write_text
 from amber_loc.wrappers import LocalizationWrapper
 
-from .callbacks import CurriculumCallback, ProgressCallback, atomic_save
+from .callbacks import CriticWarmupCallback, CurriculumCallback, ProgressCallback, atomic_save
 from .config import TrainConfig
 from .policy import NeighbourSetExtractor
 from .vec_env import SwarmVecEnv
@@ -100,8 +100,9 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
     progress = ProgressCallback(run_dir, cfg.checkpoint_every, verbose=verbose)
     curriculum = CurriculumCallback(cfg.robots, cfg.curriculum_threshold,
                                     cfg.curriculum_window, verbose=verbose)
+    warmup = CriticWarmupCallback(cfg.critic_warmup, verbose=verbose)
     t0 = time.perf_counter()
-    model.learn(cfg.total_timesteps, callback=CallbackList([curriculum, progress]))
+    model.learn(cfg.total_timesteps, callback=CallbackList([warmup, curriculum, progress]))
     wall = time.perf_counter() - t0
     path = atomic_save(model, cfg.save_path or run_dir / "final.zip")
     meta = {"config": cfg.to_dict(), "wall_s": wall, "timesteps": int(model.num_timesteps),

@@ -8,7 +8,12 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
-from agents.callbacks import CurriculumCallback, atomic_save
+from agents.callbacks import (
+    CriticWarmupCallback,
+    CurriculumCallback,
+    atomic_save,
+    value_parameter_names,
+)
 from agents.config import TrainConfig, load_train_config
 from agents.evaluate import evaluate, mean_interval, parse_tracker, wilson_interval
 from agents.policy import NeighbourSetExtractor
@@ -115,6 +120,25 @@ def test_curriculum_stage_change_keeps_the_policy(tmp_path):
     model2.learn(8 * 64 * 2, callback=cb2)
     assert cb2.robots == 4 and model2.policy is policy2
     assert [h["robots"] for h in cb2.history] == [2.0, 4.0]
+
+
+def test_critic_warmup_trains_only_the_value_function_then_everything(tmp_path):
+    cfg = _tiny(tmp_path, total_timesteps=512, learning_rate=1e-3)
+    model = make_model(cfg, make_vec_env(cfg))
+    value = value_parameter_names(model.policy)
+    assert value and all(k.startswith(("value_net", "mlp_extractor.value_net")) for k in value)
+    before = _params(model)
+    cb = CriticWarmupCallback(256)
+    model.learn(256, callback=cb)  # one rollout, all of it in the warm-up
+    after = _params(model)
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and changed <= value
+    assert all(p.requires_grad for p in model.policy.parameters())  # released at its end
+    model.learn(256, reset_num_timesteps=False, callback=CriticWarmupCallback(256))
+    assert "action_net.weight" in {k for k, v in _params(model).items()
+                                   if not torch.equal(after[k], v)}
+    with pytest.raises(ValueError, match="timesteps"):
+        CriticWarmupCallback(-1)
 
 
 def test_save_load_round_trip_and_evaluate(tmp_path):

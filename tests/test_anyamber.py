@@ -351,3 +351,23 @@ def test_map_fused_fuses_in_map_views_only(torch_one_thread, seq, anchored, mode
     assert np.abs(fused - run(anchored, "egat")).max() > 1e-4
     with pytest.raises(ValueError, match="rpgo_prior"):
         AnyAmberOptions(rpgo_prior="both")
+
+
+def test_cpgo_runs_full_iterations_while_a_view_settles(torch_one_thread, seq, anchored, model):
+    """CPGO takes ``pgo.iterations`` in a warm-up view's first ``settle_frames`` frames, then
+    ``cpgo_iterations``; a re-initialized view settles again; ``settle_frames=0`` never, and
+    views without the warm-up (map frame) never."""
+    tr = AnyAmberTracker(model, AnyAmberOptions(settle_frames=4, cpgo_iterations=2))
+    tr.reset()
+    used = []
+    for k in range(8):
+        tr.update(seq.frame(k))
+        used.append(tr._cpgo_iterations(seq.frame(k)))
+    assert used[:4] == [tr.opt.iterations] * 4 and used[-3:] == [2, 2, 2]
+    tr.alive[1] = False  # a diverged view re-initializes next frame
+    tr.update(seq.frame(8))
+    assert tr._age[1] == 1 and tr._cpgo_iterations(seq.frame(8)) == tr.opt.iterations
+    for data, settle in ((seq, 0), (anchored, 4)):
+        other = AnyAmberTracker(model, AnyAmberOptions(settle_frames=settle, cpgo_iterations=2))
+        other.update(data.frame(0))
+        assert other._cpgo_iterations(data.frame(0)) == 2

@@ -61,6 +61,12 @@ class AnyAmberOptions(Checked):
     Attributes:
         gru, cpgo, egat, rpgo: stage switches (at least one of cpgo / egat / rpgo).
         cpgo_iterations, rpgo_iterations: LM iterations of the two optimizers (>= 1).
+        settle_frames: while a live view that takes the PGO warm-up (collinear tags, robot
+            frame: ``PGOTracker._ring_view``) is in its first ``settle_frames`` frames since
+            it (re)started, CPGO runs the PGO tracker's ``pgo.iterations`` instead of
+            ``cpgo_iterations``: the initialization is still far off, 3 iterations leave it
+            there and the warm-up's rotation vote reads those poses (sim-spiral: README
+            design alternative (e)). 0 turns it off.
         range_sigma_floor: lower bound (m) on the GRU's range sigma in the optimizers.
         egat_var_floor: lower bound (m^2, rad^2) on EGAT's variances in the RPGO prior.
         egat_observed_only: take EGAT's output only on coordinates the frame observes
@@ -98,6 +104,7 @@ class AnyAmberOptions(Checked):
     rpgo: bool = True
     cpgo_iterations: int = num(3, 1, integer=True)
     rpgo_iterations: int = num(5, 1, integer=True)
+    settle_frames: int = num(5, 0, integer=True)
     range_sigma_floor: float = num(0.03, 0.0, lo_open=True, finite=True)
     egat_var_floor: float = num(1e-3, 0.0, lo_open=True, finite=True)
     egat_range_sigma: float | None = 0.1
@@ -341,6 +348,14 @@ class AnyAmberTracker(PGOTracker):
             self.cov[v][p.base_robots] = p.prior_cov
         return self._snapshot()
 
+    def _cpgo_iterations(self, frame: MeasurementFrame) -> int:
+        """CPGO's LM iterations this frame (``settle_frames``; a view's age is 1 in the frame
+        it starts, :meth:`_begin`)."""
+        young = (self._age <= self.aopt.settle_frames) & self.alive
+        if any(self._ring_view(frame, int(v)) for v in np.flatnonzero(young)):
+            return self.opt.iterations
+        return self.aopt.cpgo_iterations
+
     def _timed(self, name: str, t0: float) -> float:
         t1 = time.perf_counter()
         self.timings[name] = (t1 - t0) * 1e3
@@ -378,7 +393,7 @@ class AnyAmberTracker(PGOTracker):
             t0 = self._timed("problem", t0)
             res, propagated = None, problems
             if a.cpgo:
-                res = self._solve(problems, a.cpgo_iterations, bias)
+                res = self._solve(problems, self._cpgo_iterations(frame), bias)
                 problems = self._from_state(problems)
                 t0 = self._timed("cpgo", t0)
             if self.record:
@@ -403,7 +418,18 @@ def _split(arrays: tuple[np.ndarray, ...], counts: list[int]) -> list[tuple[np.n
     return [tuple(p[k] for p in parts) for k in range(len(counts))]
 
 
-def _solve_many(trackers, problems, iterations: int, bias) -> list:
+def _solve_many(trackers, problems, iterations: int | list[int], bias) -> list:
+    """Batched solves over every tracker's views: one with ``iterations``, or with one count
+    per tracker (CPGO's :meth:`AnyAmberTracker._cpgo_iterations`) one per distinct count."""
+    if isinstance(iterations, list):
+        counts = iterations
+        res: list = [None] * len(trackers)
+        for it in sorted(set(counts)):
+            ks = [k for k, c in enumerate(counts) if c == it]
+            part = _solve_many([trackers[k] for k in ks], [problems[k] for k in ks], it, bias)
+            for k, r in zip(ks, part):
+                res[k] = r
+        return res
     counts = [len(p) for p in problems]
     flat = [q for p in problems for q in p]
     solved = solve_problems(flat, trackers[0].opt, iterations, bias)
@@ -436,7 +462,8 @@ def update_many(trackers: list[AnyAmberTracker],
         res: list = [None] * len(trackers)
         propagated = [q for p in problems for q in p]
         if a.cpgo:
-            res = _solve_many(trackers, problems, a.cpgo_iterations, bias)
+            res = _solve_many(trackers, problems,
+                              [t._cpgo_iterations(f) for t, f in zip(trackers, frames)], bias)
             problems = [t._from_state(p) for t, p in zip(trackers, problems)]
         if a.egat:
             counts = [len(p) for p in problems]

@@ -5,7 +5,11 @@ solved in ONE batched Levenberg-Marquardt call):
 
 1. prior: the last estimate propagated by odometry (:func:`~.init.propagate`), covariance grown
    by process noise; on the first frame, after a gap of ``reinit_gap`` s, or after divergence,
-   re-initialized by multilateration (map) or MDS + bearings (robot frame);
+   re-initialized by multilateration (map) or MDS + bearings (robot frame); in map-frame views
+   with coplanar anchors a robot whose track fits its odometry clearly worse than the track's
+   mirror image across the anchor plane is reflected across it (``plane_mirror_check``,
+   :class:`~.plane_mirror.AnchorMirrorCheck`: ranges cannot tell the two sides apart;
+   tunnel-fly PGO 1.277 -> 1.162 m, the other scenes and recordings unchanged);
 2. association of the anonymous bearings: ``nearest`` (each detection to the robot whose
    predicted bearing is closest in cosine, mutual best, above ``cos_threshold``: the paper's
    "handcraft" matcher), ``truth`` (upper bound, reads the ground truth) or ``none``;
@@ -59,6 +63,7 @@ from ..pgo import (
 )
 from ..problem import REF_MAP, ProblemBatch, batch_problems, build_problem, to_reference
 from .base import UNKNOWN_VAR, Estimate, sanitize
+from .ekf import anchors_coplanar
 from .heading import MotionHeadingCheck
 from .init import (
     TURNS,
@@ -75,6 +80,7 @@ from .init import (
     rotation_scores,
     yaw_vote,
 )
+from .plane_mirror import AnchorMirrorCheck
 
 __all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread",
            "solve_problems", "view_in_frame"]
@@ -119,11 +125,16 @@ class PGOOptions(Checked):
     gate_frames: str = choice("map", "map", "all")
     lost_frames: int = num(3, 1, integer=True)
     heading_check: bool = True
+    plane_mirror_check: bool = True
     view_consensus: bool = True
     revote_margin: int | None = 2
     warmup_frames: int = num(5, 0, integer=True)
 
     def _check(self) -> None:
+        for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
+                     "plane_mirror_check", "view_consensus"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
         if self.gate_sigma is not None and not self.gate_sigma > 0:
             raise ValueError(f"PGOOptions.gate_sigma={self.gate_sigma!r} must be > 0 or None")
         m = self.revote_margin
@@ -260,6 +271,7 @@ class PGOTracker:
         self._age = np.zeros(0, np.int64)  # per view: frames since it (re)started
         self._turn_score = np.zeros((0, TURNS.size))  # per view: warm-up rotation votes
         self._headings: dict[int, MotionHeadingCheck] = {}  # per map-frame view
+        self._plane_mirrors: dict[int, AnchorMirrorCheck] = {}  # per map view, coplanar anchors
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -346,6 +358,7 @@ class PGOTracker:
             self.alive = np.zeros(refs.size, bool)
             self._lost = np.zeros((refs.size, n), np.int64)
             self._headings = {}
+            self._plane_mirrors = {}
             self._cost_ema = np.zeros(refs.size)
             self._age = np.zeros(refs.size, np.int64)
             self._turn_score = np.zeros((refs.size, TURNS.size))
@@ -354,6 +367,7 @@ class PGOTracker:
         if dt > self.opt.reinit_gap or dt < 0:
             self.alive[:] = False
         self._check_headings(frame, dt)
+        self._check_plane_mirror(frame, dt)
         self._predict(frame, dt)
         self._recover_lost(frame)
         self._share_views(frame)
@@ -411,6 +425,29 @@ class PGOTracker:
             turn = check.update(self.poses[v], frame, dt)
             hit = np.flatnonzero(np.isfinite(turn))
             self._fresh_heading(v, hit, self.poses[v][hit, 3] + turn[hit])
+
+    def _check_plane_mirror(self, frame: MeasurementFrame, dt: float) -> None:
+        """Map-frame views with coplanar anchors and ``plane_mirror_check``: a robot whose
+        estimated track fits its odometry much worse than the track's mirror image across the
+        anchor plane (:class:`~.plane_mirror.AnchorMirrorCheck`) is reflected across it (its
+        position covariance with it); its motion-heading window restarts."""
+        lay = frame.layout
+        if not self.opt.plane_mirror_check or lay.num_anchors < 3 \
+                or not anchors_coplanar(lay.anchor_positions):
+            return
+        for v, ref in enumerate(self.refs):
+            if ref != REF_MAP:
+                continue
+            check = self._plane_mirrors.setdefault(v, AnchorMirrorCheck(lay.anchor_positions))
+            if not self.alive[v]:
+                check.restart(lay.num_robots)
+                continue
+            hit = np.flatnonzero(check.update(self.poses[v], frame, dt))
+            for i in hit:
+                self.poses[v][i, :3] = check.mirror(self.poses[v][i, :3])
+                self.cov[v][i] = check.reflect_cov(self.cov[v][i])
+            if hit.size and v in self._headings:
+                self._headings[v].restart(self.poses[v], hit)
 
     def _fresh_heading(self, v: int, robots, yaw) -> None:
         """Give ``robots`` of view ``v`` a new heading ``yaw``: uncorrelated, variance 0.1 rad^2
