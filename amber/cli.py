@@ -104,7 +104,8 @@ def _cmd_experiment_curve(args: argparse.Namespace) -> int:
     from amber_loc.train.finetune import FinetuneConfig
     rows = finetune_curve(_split(args.scenes), [int(c) for c in _split(args.counts)],
                           test_frames=args.max_frames, pretrained=args.checkpoint,
-                          config=FinetuneConfig(rounds=args.rounds, epochs=args.epochs))
+                          config=FinetuneConfig(rounds=args.rounds, epochs=args.epochs),
+                          rpgo_prior=args.rpgo_prior)
     _write_json({"results": rows}, args.json)
     return 0
 
@@ -216,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     xc.add_argument("--checkpoint", default=None, help="pretrained (default: shipped)")
     xc.add_argument("--rounds", type=int, default=2)
     xc.add_argument("--epochs", type=int, default=4)
+    xc.add_argument("--rpgo-prior", default=None, choices=("map-fused", "egat", "fused"),
+                    help="AnyAmberOptions.rpgo_prior (default: the tracker's, map-fused)")
     xc.add_argument("--json", default=None)
     xc.set_defaults(func=_cmd_experiment_curve)
     xr = xsub.add_parser("robots", help="EGAT trained on 3/6/9/12/3-12 robots, tested on 3-16 "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
+from dataclasses import replace
 from typing import Any
 
 from .data.scenes import load_scene, rollout
@@ -41,14 +42,18 @@ def finetune_trajectories(scene: str, count: int) -> list[Sequence]:
 def finetune_curve(scenes: Seq[str], counts: Seq[int] = (1, 2, 3, 4, 5),
                    test_frames: int | None = 300, pretrained: str | None = None,
                    config: FinetuneConfig | None = None,
-                   log: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Rows ``{scene, trajectories, init, rmse_m}`` for init in (pretrained, scratch)."""
+                   log: Callable[[str], None] = print,
+                   rpgo_prior: str | None = None) -> list[dict[str, Any]]:
+    """Rows ``{scene, trajectories, init, rmse_m}`` for init in (pretrained, scratch);
+    ``rpgo_prior`` overrides :attr:`AnyAmberOptions.rpgo_prior` (fine-tuning and test)."""
     rows = []
     for scene in scenes:
         test = scene_case(scene, frames=test_frames).test
         pool = finetune_trajectories(scene, max(counts))
         bias = calibrate(pool[0]).bias
         opts = AnyAmberMethods.options(ABLATIONS["full"], bias)
+        if rpgo_prior is not None:
+            opts = replace(opts, rpgo_prior=rpgo_prior)
         for k in counts:
             for init in ("pretrained", "scratch"):
                 model = (AnyAmberModel() if init == "scratch"

@@ -371,3 +371,23 @@ def test_cpgo_runs_full_iterations_while_a_view_settles(torch_one_thread, seq, a
         other = AnyAmberTracker(model, AnyAmberOptions(settle_frames=settle, cpgo_iterations=2))
         other.update(data.frame(0))
         assert other._cpgo_iterations(data.frame(0)) == 2
+
+
+def test_update_many_with_views_of_different_ages(torch_one_thread, seq, model):
+    """One tracker still settling, one past it: the batched CPGO splits by iteration count
+    and still equals one-by-one updates."""
+    from amber_loc.trackers.anyamber import update_many
+    opts = AnyAmberOptions(settle_frames=3)
+    single = [AnyAmberTracker(model, opts) for _ in range(2)]
+    batched = [AnyAmberTracker(model, opts) for _ in range(2)]
+    for k in range(6):  # the first pair runs ahead
+        single[0].update(seq.frame(k))
+        batched[0].update(seq.frame(k))
+    for t in range(6, 10):
+        frames = [seq.frame(t), seq.frame(t - 6)]
+        want = [tr.update(f) for tr, f in zip(single, frames)]
+        for w, g in zip(want, update_many(batched, frames)):
+            np.testing.assert_allclose(g.poses, w.poses, atol=1e-6)
+        if t == 6:  # the counts this frame's CPGO used
+            full = batched[0].opt.iterations
+            assert [tr._cpgo_iterations(f) for tr, f in zip(batched, frames)] == [3, full]

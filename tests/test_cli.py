@@ -77,3 +77,24 @@ def test_data_generate_and_bench_pgo_commands(tmp_path):
     rows = json.loads(out.read_text())["results"]
     assert {r["solver"] for r in rows} == {"amber", "scipy"}
     assert all(r["ms_per_problem"] > 0 for r in rows)
+
+
+def test_experiment_finetune_curve_tiny(tmp_path, monkeypatch):
+    """``amber experiment finetune-curve`` at a tiny size: one trajectory, pretrained and
+    scratch rows, ``--rpgo-prior`` reaching the tracker's options."""
+    import amber_loc.experiments as ex
+    seen = []
+    real = ex.finetune
+
+    def spy(model, seqs, opts, config=None, **kw):
+        seen.append(opts.rpgo_prior)
+        small = ex.FinetuneConfig(range_steps=0, matcher_steps=0, rounds=1, epochs=1,
+                                  max_problems=8)
+        return real(model, [s.slice(0, 20) for s in seqs], opts, small, **kw)
+    monkeypatch.setattr(ex, "finetune", spy)
+    out = tmp_path / "curve.json"
+    assert cli_main(["experiment", "finetune-curve", "--scenes", "plane", "--counts", "1",
+                     "--max-frames", "15", "--rpgo-prior", "egat", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["trajectories"], r["init"]) for r in rows] == [(1, "pretrained"), (1, "scratch")]
+    assert all(np.isfinite(r["rmse_m"]) for r in rows) and seen == ["egat", "egat"]

@@ -16,8 +16,9 @@ batched call per stage:
    sigma.
 3. **Association** of the anonymous bearings (``pgo.association``: ``truth`` in training and as
    an upper bound, ``nearest`` handcraft matcher, ``none``); the estimate's ``info`` says which.
-4. **CPGO**: ``cpgo_iterations`` LM iterations from the prior with this frame's observations:
-   a refined prior for the network.
+4. **CPGO**: ``cpgo_iterations`` LM iterations from the prior with this frame's observations
+   (the PGO tracker's full count while a warm-up view settles, ``settle_frames``): a refined
+   prior for the network.
 5. **EGAT** on the unified graph of each view
    (:func:`~amber_loc.nn.egat_graph.graphs_from_problems`): corrections to the prior poses and
    their variances, taken only on coordinates the frame observes (:func:`keep_unobservable`).
