@@ -438,7 +438,9 @@ class PGOTracker:
         for v, ref in enumerate(self.refs):
             if ref != REF_MAP:
                 continue
-            check = self._plane_mirrors.setdefault(v, AnchorMirrorCheck(lay.anchor_positions))
+            check = self._plane_mirrors.get(v)
+            if check is None:
+                check = self._plane_mirrors[v] = AnchorMirrorCheck(lay.anchor_positions)
             if not self.alive[v]:
                 check.restart(lay.num_robots)
                 continue
