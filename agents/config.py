@@ -77,6 +77,9 @@ class TrainConfig(Checked):
         if self.slots < max(self.robots):
             raise ValueError(f"TrainConfig.slots={self.slots!r} must be >= max(robots)="
                              f"{max(self.robots)}")
+        if self.critic_warmup and not self.init_policy:
+            raise ValueError(f"TrainConfig.critic_warmup={self.critic_warmup!r} needs "
+                             "init_policy: it protects a loaded policy (0 without one)")
 
     def env_kwargs(self, robots: int) -> dict[str, Any]:
         """Keyword arguments of ``swarm_v0.parallel_env`` for one stage."""

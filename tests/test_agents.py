@@ -139,6 +139,8 @@ def test_critic_warmup_trains_only_the_value_function_then_everything(tmp_path):
                                    if not torch.equal(after[k], v)}
     with pytest.raises(ValueError, match="timesteps"):
         CriticWarmupCallback(-1)
+    with pytest.raises(ValueError, match="critic_warmup=512 needs init_policy"):
+        TrainConfig(critic_warmup=512)
 
 
 def test_save_load_round_trip_and_evaluate(tmp_path):
