@@ -32,6 +32,8 @@ import numpy as np
 
 from amber_env.measurements import MeasurementFrame
 
+from .motion_window import OdometryWindows, track_rotation
+
 __all__ = ["MotionHeadingCheck"]
 
 
@@ -39,7 +41,7 @@ def _wrap(a: np.ndarray | float) -> np.ndarray:
     return np.angle(np.exp(1j * np.asarray(a, float)))
 
 
-class MotionHeadingCheck:
+class MotionHeadingCheck(OdometryWindows):
     """Per-robot windows of estimated positions versus dead-reckoned odometry (map frame).
 
     Args:
@@ -53,38 +55,28 @@ class MotionHeadingCheck:
     def __init__(self, min_travel: float = 0.5, max_error: float = np.radians(20.0),
                  max_age: float = 8.0, unsure_travel: float = 0.25,
                  unsure_error: float = np.radians(10.0)) -> None:
-        self.min_travel, self.max_error, self.max_age = min_travel, max_error, max_age
+        super().__init__(max_age)
+        self.min_travel, self.max_error = min_travel, max_error
         self.unsure_travel, self.unsure_error = unsure_travel, unsure_error
-        self.confirmed = np.zeros(0, bool)
-        self._p: list[list[complex]] = []
-        self._d: list[list[complex]] = []
-        self.odo = np.zeros(0, complex)  # dead-reckoned position in the window-start frame
-        self.phi = np.zeros(0)  # dead-reckoned heading increment
-        self.age = np.zeros(0)
 
     def _resize(self, n: int) -> None:
+        super()._resize(n)
         self.confirmed = np.zeros(n, bool)
-        self._p, self._d = [[] for _ in range(n)], [[] for _ in range(n)]
-        self.odo, self.phi, self.age = np.zeros(n, complex), np.zeros(n), np.zeros(n)
 
     def restart(self, poses: np.ndarray, robots: np.ndarray | None = None,
                 unconfirm: bool = True) -> None:
         """Start new windows for ``robots`` (default: all) of ``poses`` (N, 4); with
         ``unconfirm`` their headings count as unconfirmed again (a re-initialized view)."""
-        n = poses.shape[0]
-        if self.confirmed.shape[0] != n:
-            self._resize(n)
-        sel = np.arange(n) if robots is None else np.asarray(robots, np.int64)
-        for i in sel:
-            self._p[i], self._d[i] = [], []
-        self.odo[sel], self.phi[sel], self.age[sel] = 0.0, 0.0, 0.0
+        if self.size != poses.shape[0]:
+            self._resize(poses.shape[0])
+        self.clear(robots)
         if unconfirm:
-            self.confirmed[sel] = False
+            self.confirmed[np.arange(self.size) if robots is None else robots] = False
 
     def _fit(self, i: int) -> tuple[float, float]:
         """(heading now, scale) of robot ``i``'s window (see the module docstring)."""
-        p, d = np.asarray(self._p[i]), np.asarray(self._d[i])
-        z = np.sum(np.conj(d - d.mean()) * (p - p.mean()))
+        p3, d, _ = self.window(i)
+        z = track_rotation(p3[:, 0] + 1j * p3[:, 1], d)
         den = float(np.sum(np.abs(d - d.mean()) ** 2))
         return float(np.angle(z)) + float(self.phi[i]), abs(z) / max(den, 1e-12)
 
@@ -92,15 +84,9 @@ class MotionHeadingCheck:
         """Add the last estimate ``poses`` (N, 4) to the windows and judge the ready ones, then
         dead-reckon this frame's odometry over ``dt``. Returns (N,) heading corrections in rad
         (NaN: none); a judged robot's window restarts."""
-        n = poses.shape[0]
-        if self.confirmed.shape[0] != n:
-            self._resize(n)
-        out = np.full(n, np.nan)
-        for i in range(n):
-            self._p[i].append(complex(poses[i, 0], poses[i, 1]))
-            self._d[i].append(complex(self.odo[i]))
-        travel = np.abs(self.odo)
-        ready = travel >= np.where(self.confirmed, self.min_travel, self.unsure_travel)
+        self.record(poses)
+        out = np.full(poses.shape[0], np.nan)
+        ready = np.abs(self.odo) >= np.where(self.confirmed, self.min_travel, self.unsure_travel)
         for j in np.flatnonzero(ready):
             i = int(j)
             heading, scale = self._fit(i)
@@ -110,12 +96,5 @@ class MotionHeadingCheck:
             if abs(err) > (self.max_error if self.confirmed[i] else self.unsure_error):
                 out[i] = err
             self.confirmed[i] = True
-        odo = frame.odometry
-        self.restart(poses, np.flatnonzero(ready | (self.age > self.max_age) | ~odo.valid),
-                     unconfirm=False)
-        v = np.where(odo.valid[:, None], odo.velocity[:, :2], 0.0)
-        w = np.where(odo.valid, odo.yaw_rate, 0.0)
-        self.odo += dt * np.exp(1j * self.phi) * (v[:, 0] + 1j * v[:, 1])
-        self.phi += dt * w
-        self.age += dt
+        self.advance(frame, dt, ready)
         return out

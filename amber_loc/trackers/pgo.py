@@ -433,7 +433,7 @@ class PGOTracker:
         position covariance with it); its motion-heading window restarts."""
         lay = frame.layout
         if not self.opt.plane_mirror_check or lay.num_anchors < 3 \
-                or not anchors_coplanar(lay.anchor_positions):
+                or not anchors_coplanar(lay.anchor_positions):  # ~10 us
             return
         for v, ref in enumerate(self.refs):
             if ref != REF_MAP:
@@ -442,7 +442,7 @@ class PGOTracker:
             if check is None:
                 check = self._plane_mirrors[v] = AnchorMirrorCheck(lay.anchor_positions)
             if not self.alive[v]:
-                check.restart(lay.num_robots)
+                check.restart(self.poses[v])
                 continue
             hit = np.flatnonzero(check.update(self.poses[v], frame, dt))
             for i in hit:

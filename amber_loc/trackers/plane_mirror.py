@@ -31,6 +31,8 @@ import numpy as np
 
 from amber_env.measurements import MeasurementFrame
 
+from .motion_window import OdometryWindows, track_rotation
+
 __all__ = ["AnchorMirrorCheck", "anchor_plane"]
 
 
@@ -41,7 +43,7 @@ def anchor_plane(anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c, vt[-1] / np.linalg.norm(vt[-1])
 
 
-class AnchorMirrorCheck:
+class AnchorMirrorCheck(OdometryWindows):
     """Per-robot windows of estimated positions versus dead-reckoned odometry (map frame).
 
     Args:
@@ -54,15 +56,9 @@ class AnchorMirrorCheck:
 
     def __init__(self, anchors: np.ndarray, travel: float = 1.0, ratio: float = 0.25,
                  min_rms: float = 0.05, max_age: float = 10.0) -> None:
+        super().__init__(max_age)
         self.c, self.n = anchor_plane(np.asarray(anchors, float))
-        self.travel, self.ratio, self.min_rms, self.max_age = travel, ratio, min_rms, max_age
-        self._p: list[list[np.ndarray]] = []
-        self._d: list[list[complex]] = []
-        self._h: list[list[float]] = []
-        self.odo = np.zeros(0, complex)
-        self.vert = np.zeros(0)
-        self.phi = np.zeros(0)
-        self.age = np.zeros(0)
+        self.travel, self.ratio, self.min_rms = travel, ratio, min_rms
 
     def mirror(self, points: np.ndarray) -> np.ndarray:
         """Points (..., 3) reflected across the anchor plane."""
@@ -75,27 +71,22 @@ class AnchorMirrorCheck:
         m[:3, :3] -= 2.0 * np.outer(self.n, self.n)
         return m @ cov @ m.T
 
-    def restart(self, n: int, robots: np.ndarray | None = None) -> None:
-        """Start new windows for ``robots`` (default: all) of ``n`` robots."""
-        if self.odo.shape[0] != n:
-            self._p, self._d, self._h = [[] for _ in range(n)], [[] for _ in range(n)], \
-                [[] for _ in range(n)]
-            self.odo, self.vert = np.zeros(n, complex), np.zeros(n)
-            self.phi, self.age = np.zeros(n), np.zeros(n)
-        sel = np.arange(n) if robots is None else np.asarray(robots, np.int64)
-        for i in sel:
-            self._p[i], self._d[i], self._h[i] = [], [], []
-        self.odo[sel], self.vert[sel], self.phi[sel], self.age[sel] = 0.0, 0.0, 0.0, 0.0
+    def restart(self, poses: np.ndarray, robots: np.ndarray | None = None) -> None:
+        """Start new windows for ``robots`` (default: all) of ``poses`` (N, 4)."""
+        if self.size != poses.shape[0]:
+            self._resize(poses.shape[0])
+        self.clear(robots)
 
-    def residual(self, q: np.ndarray, d: np.ndarray, h: np.ndarray) -> float:
+    @staticmethod
+    def residual(q: np.ndarray, d: np.ndarray, h: np.ndarray) -> float:
         """Residual of a track ``q`` (K, 3) against odometry ``d`` (K,) complex and ``h`` (K,)
         after the best horizontal rotation (see the module docstring)."""
-        qc = (q[:, 0] + 1j * q[:, 1]) - (q[:, 0] + 1j * q[:, 1]).mean()
-        dc = d - d.mean()
-        z = np.sum(np.conj(dc) * qc)
+        qh = q[:, 0] + 1j * q[:, 1]
+        z = track_rotation(qh, d)
         rot = np.exp(1j * np.angle(z)) if abs(z) > 0 else 1.0
         vz = (q[:, 2] - q[:, 2].mean()) - (h - h.mean())
-        return float(np.sum(np.abs(qc - rot * dc) ** 2) + np.sum(vz ** 2))
+        return float(np.sum(np.abs((qh - qh.mean()) - rot * (d - d.mean())) ** 2)
+                     + np.sum(vz ** 2))
 
     def update(self, poses: np.ndarray, frame: MeasurementFrame, dt: float) -> np.ndarray:
         """Add the estimate ``poses`` (N, 4) to the windows, judge the ready ones, then
@@ -103,30 +94,16 @@ class AnchorMirrorCheck:
         across the plane. A window grows until it decides (a flip, or the estimate fitting
         clearly better than its mirror) or grows older than ``max_age``: the two tracks
         differ only by the motion along the plane's normal, which may take a while."""
+        self.record(poses)
         n = poses.shape[0]
-        if self.odo.shape[0] != n:
-            self.restart(n)
-        flip = np.zeros(n, bool)
-        for i in range(n):
-            self._p[i].append(poses[i, :3].copy())
-            self._d[i].append(complex(self.odo[i]))
-            self._h[i].append(float(self.vert[i]))
-        ready = np.hypot(np.abs(self.odo), self.vert) >= self.travel
-        done = np.zeros(n, bool)
-        for j in np.flatnonzero(ready):
+        flip, done = np.zeros(n, bool), np.zeros(n, bool)
+        for j in np.flatnonzero(np.hypot(np.abs(self.odo), self.vert) >= self.travel):
             i = int(j)
-            p, d, h = np.asarray(self._p[i]), np.asarray(self._d[i]), np.asarray(self._h[i])
+            p, d, h = self.window(i)
             r_est = self.residual(p, d, h)
             r_mir = self.residual(self.mirror(p), d, h)
             floor = self.min_rms ** 2 * len(p)
             flip[i] = r_mir < self.ratio * r_est and r_est > floor
             done[i] = flip[i] or (r_est < self.ratio * r_mir and r_mir > floor)
-        odo = frame.odometry
-        self.restart(n, np.flatnonzero(done | (self.age > self.max_age) | ~odo.valid))
-        v = np.where(odo.valid[:, None], odo.velocity, 0.0)
-        w = np.where(odo.valid, odo.yaw_rate, 0.0)
-        self.odo += dt * np.exp(1j * self.phi) * (v[:, 0] + 1j * v[:, 1])
-        self.vert += dt * v[:, 2]
-        self.phi += dt * w
-        self.age += dt
+        self.advance(frame, dt, done)
         return flip
