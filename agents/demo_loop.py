@@ -17,7 +17,7 @@ import numpy as np
 from amber_env.measurements import GroundTruth, MeasurementFrame
 from amber_loc.problem import REF_MAP, from_reference
 from amber_loc.trackers.base import Estimate
-from amber_loc.wrappers import BIASED_TRACKERS, TRUTH_TRACKERS, get_tracker, truth_in_views
+from amber_loc.wrappers import TRUTH_TRACKERS, get_tracker, truth_in_views, with_range_bias
 
 __all__ = ["TrackerPanel", "overlay_in_world", "estimate_rmse"]
 
@@ -48,9 +48,7 @@ class TrackerPanel:
     def __init__(self, names: list[str], seed: int = 0, range_bias: float | None = None) -> None:
         self.trackers: dict[str, Any] = {}
         for name in names:
-            kw: dict[str, Any] = {"seed": seed} if name == "pgo" else {}
-            if name in BIASED_TRACKERS and range_bias is not None:
-                kw["bias"] = range_bias
+            kw = with_range_bias(name, {"seed": seed} if name == "pgo" else {}, range_bias)
             self.trackers[name] = get_tracker(name, **kw)
         self.sums = dict.fromkeys(self.trackers, 0.0)
         self.counts = dict.fromkeys(self.trackers, 0)

@@ -58,7 +58,7 @@ from .trackers.oracle import truth_in_views, truth_views
 
 __all__ = ["LocalizationWrapper", "NoisyOracleTracker", "get_tracker", "TRACKERS",
            "BIASED_TRACKERS", "COV_CLIP", "cov_feature_count", "truth_in_views",
-           "calibrate_range_bias"]
+           "calibrate_range_bias", "with_range_bias"]
 
 COV_CLIP = 10.0  # m: covariance features are clipped here (an unknown entry is 100 m)
 TRUTH_TRACKERS = ("oracle", "noisy-oracle")
@@ -100,13 +100,21 @@ def _check_range_bias(range_bias: Any) -> None:
                          "number (m)")
 
 
-def _with_bias(name: str, kwargs: dict[str, Any], range_bias: Any, env: Any) -> dict[str, Any]:
-    """``kwargs`` with the range bias added for a tracker that takes one and was given none."""
-    if name not in BIASED_TRACKERS or range_bias is None or "bias" in kwargs:
+def with_range_bias(name: str, kwargs: dict[str, Any], bias: float | None) -> dict[str, Any]:
+    """``kwargs`` of tracker ``name`` with ``bias`` (m) added when the tracker takes one
+    (:data:`BIASED_TRACKERS`) and ``kwargs`` set none."""
+    if name not in BIASED_TRACKERS or bias is None or "bias" in kwargs:
         return kwargs
-    value = (calibrate_range_bias(env.unwrapped.cfg) if range_bias == "calibrate"
-             else float(range_bias))
-    return {**kwargs, "bias": value}
+    return {**kwargs, "bias": float(bias)}
+
+
+def _with_bias(name: str, kwargs: dict[str, Any], range_bias: Any, env: Any) -> dict[str, Any]:
+    """:func:`with_range_bias` with ``range_bias="calibrate"`` resolved on ``env``'s config."""
+    if range_bias == "calibrate":
+        if name not in BIASED_TRACKERS or "bias" in kwargs:
+            return kwargs  # nothing to calibrate for
+        range_bias = calibrate_range_bias(env.unwrapped.cfg)
+    return with_range_bias(name, kwargs, range_bias)
 
 
 def cov_feature_count(k: int) -> int:

@@ -62,11 +62,10 @@ def trackers(bias: float = 0.0) -> dict[str, Callable[[], Any]]:
     }
 
 
-def in_leader_frame(xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """(N-1, 2) followers' positions in robot 0's frame from positions (N, 2), yaws (N,)."""
-    c, s = np.cos(yaw[0]), np.sin(yaw[0])
-    d = xy[1:] - xy[0]
-    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+def in_leader_frame(poses: np.ndarray) -> np.ndarray:
+    """(N-1, 2) followers' x-y in robot 0's frame from poses (N, 4)."""
+    from amber_loc.problem import to_reference
+    return to_reference(poses[1:], poses[0])[:, :2]
 
 
 def errors(make: Callable[[], Any], episodes: list[tuple[list, list]]) -> dict[str, float]:
@@ -78,8 +77,8 @@ def errors(make: Callable[[], Any], episodes: list[tuple[list, list]]) -> dict[s
             p = est.poses[0]
             xy.append(np.linalg.norm(p[:, :2] - g.position[:, :2], axis=1))
             yaw.append(np.abs(np.angle(np.exp(1j * (p[:, 3] - g.yaw)))))
-            lead.append(np.linalg.norm(in_leader_frame(p[:, :2], p[:, 3])
-                                       - in_leader_frame(g.position[:, :2], g.yaw), axis=1))
+            true = np.column_stack([g.position, g.yaw])
+            lead.append(np.linalg.norm(in_leader_frame(p) - in_leader_frame(true), axis=1))
     e, h = np.concatenate(xy), np.degrees(np.concatenate(yaw))
     return {"leader_frame_median_m": float(np.median(np.concatenate(lead))),
             "xy_median_m": float(np.median(e)), "xy_p90_m": float(np.percentile(e, 90)),

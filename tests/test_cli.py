@@ -98,3 +98,19 @@ def test_experiment_finetune_curve_tiny(tmp_path, monkeypatch):
     rows = json.loads(out.read_text())["results"]
     assert [(r["trajectories"], r["init"]) for r in rows] == [(1, "pretrained"), (1, "scratch")]
     assert all(np.isfinite(r["rmse_m"]) for r in rows) and seen == ["egat", "egat"]
+
+
+def test_cli_choices_match_the_tracker_options():
+    """The parser lists AnyAmberOptions' choices literally (building it imports no torch);
+    they must stay the dataclass's."""
+    import dataclasses
+
+    from amber.cli import build_parser
+    from amber_loc.trackers.anyamber import AnyAmberOptions
+    allowed = {f.name: set(f.metadata["choices"]) for f in dataclasses.fields(AnyAmberOptions)
+               if "choices" in f.metadata}
+    sub = build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
+    curve = sub["experiment"]._subparsers._group_actions[0].choices["finetune-curve"]
+    opts = {a.dest: a for p in (sub["eval"], curve) for a in p._actions}
+    assert set(opts["range_mode"].choices) == allowed["range_mode"]
+    assert set(opts["rpgo_prior"].choices) == allowed["rpgo_prior"]

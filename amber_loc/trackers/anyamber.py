@@ -419,23 +419,24 @@ def _split(arrays: tuple[np.ndarray, ...], counts: list[int]) -> list[tuple[np.n
     return [tuple(p[k] for p in parts) for k in range(len(counts))]
 
 
-def _solve_many(trackers, problems, iterations: int | list[int], bias) -> list:
-    """Batched solves over every tracker's views: one with ``iterations``, or with one count
-    per tracker (CPGO's :meth:`AnyAmberTracker._cpgo_iterations`) one per distinct count."""
-    if isinstance(iterations, list):
-        counts = iterations
-        res: list = [None] * len(trackers)
-        for it in sorted(set(counts)):
-            ks = [k for k, c in enumerate(counts) if c == it]
-            part = _solve_many([trackers[k] for k in ks], [problems[k] for k in ks], it, bias)
-            for k, r in zip(ks, part):
-                res[k] = r
-        return res
+def _solve_many(trackers, problems, iterations: int, bias) -> list:
     counts = [len(p) for p in problems]
     flat = [q for p in problems for q in p]
     solved = solve_problems(flat, trackers[0].opt, iterations, bias)
     return [tr._absorb(p, *part) for tr, p, part in zip(trackers, problems,
                                                         _split(solved, counts))]
+
+
+def _solve_by_count(trackers, problems, iterations: list[int], bias) -> list:
+    """:func:`_solve_many` once per distinct count of ``iterations`` (one per tracker: CPGO's
+    :meth:`AnyAmberTracker._cpgo_iterations`), results in the trackers' order."""
+    res: list = [None] * len(trackers)
+    for it in sorted(set(iterations)):
+        ks = [k for k, c in enumerate(iterations) if c == it]
+        part = _solve_many([trackers[k] for k in ks], [problems[k] for k in ks], it, bias)
+        for k, r in zip(ks, part):
+            res[k] = r
+    return res
 
 
 def update_many(trackers: list[AnyAmberTracker],
@@ -463,8 +464,8 @@ def update_many(trackers: list[AnyAmberTracker],
         res: list = [None] * len(trackers)
         propagated = [q for p in problems for q in p]
         if a.cpgo:
-            res = _solve_many(trackers, problems,
-                              [t._cpgo_iterations(f) for t, f in zip(trackers, frames)], bias)
+            res = _solve_by_count(trackers, problems,
+                                  [t._cpgo_iterations(f) for t, f in zip(trackers, frames)], bias)
             problems = [t._from_state(p) for t, p in zip(trackers, problems)]
         if a.egat:
             counts = [len(p) for p in problems]
