@@ -12,6 +12,9 @@ Episodes run in the scenario's own length (``max_steps`` of the scenario file, 4
 ``cluttered_lab``) unless ``max_steps`` is given, with the training config's other env overrides
 (read from the checkpoint's ``.json`` sidecar when present).
 
+``policy`` is an SB3 zip or ``"scripted"`` (:class:`ScriptedRunner`, the non-learned
+baseline controller of :mod:`amber_env.scripted`).
+
 Tracker specs: a name (``pgo``) or a name with options ``noisy-oracle:sigma_m=0.5:sigma_yaw=0.1``.
 """
 
@@ -31,7 +34,7 @@ from amber_loc.wrappers import LocalizationWrapper
 from .vec_env import pad_observations
 
 __all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
-           "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner"]
+           "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner", "ScriptedRunner"]
 
 DEFAULT_POLICY = str(Path(__file__).resolve().parent / "checkpoints" / "formation_oracle.zip")
 Z95 = 1.959963984540054
@@ -92,6 +95,9 @@ class PolicyRunner:
         env.pop("max_steps", None)
         return env
 
+    def prepare(self, env: Any) -> None:
+        """Nothing to bind: the network reads observations only."""
+
     def act(self, obs: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
         if not obs:
             return {}
@@ -100,11 +106,35 @@ class PolicyRunner:
         return dict(zip(obs, acts))
 
 
-def load_policy(path: str | Path) -> PolicyRunner:
-    return PolicyRunner(path)
+class ScriptedRunner:
+    """``--policy scripted``: the observation-driven scripted controller
+    (:func:`amber_env.scripted.scripted_actions`) as a non-learned baseline; it acts on the same
+    wrapper observations, so it runs on any tracker."""
+
+    def __init__(self) -> None:
+        self.path = Path("scripted")
+        self.k_max, self.cov = 4, False  # the task's default neighbour count, no covariances
+        self.meta: dict[str, Any] = {}
+        self.cfg: Any = None
+
+    def env_overrides(self) -> dict[str, Any]:
+        return {}
+
+    def prepare(self, env: Any) -> None:
+        self.cfg = env.unwrapped.cfg
+
+    def act(self, obs: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
+        from amber_env.scripted import scripted_actions
+        assert self.cfg is not None, "prepare(env) first"
+        return scripted_actions(self.cfg, obs)
 
 
-def run_episode(runner: PolicyRunner, env: LocalizationWrapper, seed: int,
+def load_policy(path: str | Path) -> PolicyRunner | ScriptedRunner:
+    """An SB3 zip, or ``"scripted"`` for :class:`ScriptedRunner`."""
+    return ScriptedRunner() if str(path) == "scripted" else PolicyRunner(path)
+
+
+def run_episode(runner: PolicyRunner | ScriptedRunner, env: LocalizationWrapper, seed: int,
                 on_step: Any = None) -> dict[str, float]:
     """One episode; returns success, return, collisions and rmse_m."""
     obs, _ = env.reset(seed=seed)
@@ -126,8 +156,8 @@ def run_episode(runner: PolicyRunner, env: LocalizationWrapper, seed: int,
             "collisions": coll, "rmse_m": float(np.sqrt(np.mean(sq))) if sq else float("nan")}
 
 
-def _make_env(runner: PolicyRunner, scenario: str, robots: int, spec: str, seed: int,
-              max_steps: int | None) -> LocalizationWrapper:
+def _make_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int, spec: str,
+              seed: int, max_steps: int | None) -> LocalizationWrapper:
     name, kw = parse_tracker(spec)
     env_kw = runner.env_overrides()
     task = dict(env_kw.pop("task", {}) or {})
@@ -135,10 +165,11 @@ def _make_env(runner: PolicyRunner, scenario: str, robots: int, spec: str, seed:
     if max_steps is not None:
         env_kw["max_steps"] = max_steps
     env = swarm_v0.parallel_env(scenario, num_robots=robots, task=task, **env_kw)
+    runner.prepare(env)
     return LocalizationWrapper(env, name, covariance_features=runner.cov, seed=seed, **kw)
 
 
-def _summarize(runner: PolicyRunner, spec: str, robots: int,
+def _summarize(runner: PolicyRunner | ScriptedRunner, spec: str, robots: int,
                rows: list[dict[str, float]]) -> dict[str, Any]:
     s = np.array([r["success"] for r in rows])
     out: dict[str, Any] = {"policy": runner.path.stem, "tracker": spec, "robots": robots,

@@ -199,6 +199,7 @@ class TaskConfig(Checked):
     spacing: float = num(1.0, 0.1, 50.0)
     leader_speed: float = num(0.3, 0.0, 20.0)
     leader_turn: float = num(0.15, 0.0, 20.0)
+    feasible_turns: bool = False
     tolerance: float = num(0.3, 0.0, 50.0, lo_open=True)
     goal_margin: float = num(1.0, 0.0, 50.0)
     collision_penalty: float = num(0.5, 0.0, 100.0)
@@ -224,6 +225,11 @@ class EnvConfig(Checked):
         if self.task.name == "formation" and self.num_robots < 2:
             raise ValueError(f"num_robots={self.num_robots}: task 'formation' needs at least 2 "
                              f"robots (a leader and a follower); use task='navigation'")
+        if self.task.feasible_turns and self.task.leader_speed >= self.robot.max_speed:
+            raise ValueError(f"task.feasible_turns with task.leader_speed="
+                             f"{self.task.leader_speed} >= robot.max_speed="
+                             f"{self.robot.max_speed} leaves the leader no turn rate; lower "
+                             f"leader_speed or set feasible_turns false")
         if self.task.name == "navigation" and self.anchors.count == 0:
             raise ValueError("task 'navigation' works in the map frame and needs anchors; "
                              "set num_anchors >= 3")

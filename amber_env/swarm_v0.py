@@ -54,7 +54,8 @@ Seeding
     ``reset(seed=...)`` and handed to the world and every sensor; no global random state.
 
 Version history
-    * v0: initial release.
+    * v0: initial release. Added since, defaults unchanged (same episodes under a seed):
+      ``task.feasible_turns`` (formation leader turns bounded by the farthest slot's speed).
 """
 
 from __future__ import annotations

@@ -191,3 +191,13 @@ def test_cli_train_evaluate_and_bench_loop(tmp_path):
     assert {r["system"] for r in res["results"]} == {"plain", "wrapped"}
     assert res["ratio_wrapped_over_plain"] > 0
     assert cli_main(["train", "--config", "nope-not-a-config"]) == 2
+
+
+def test_scripted_baseline_policy_runs_on_estimates():
+    """``--policy scripted``: the scripted controller on the wrapper's observations; ground
+    truth holds the formation better than a 1 m noisy belief."""
+    res = evaluate("scripted", ["oracle", "noisy-oracle:sigma_m=1.0"], episodes=2, robots=[3],
+                   max_steps=120)
+    oracle, noisy = res["results"]
+    assert oracle["policy"] == "scripted" and oracle["rmse_m"] == pytest.approx(0.0, abs=1e-9)
+    assert oracle["return"] > noisy["return"] + 10

@@ -217,13 +217,21 @@ def test_dispatch(monkeypatch):
     res = solve_pgo(x0, factors, fixed, opts)
     assert calls and solver_mod.NUMPY_MAX_BATCH >= 1
     assert_same(torch_path(x0, factors, fixed, opts), res)
-    # float64 small batches go to NumPy too; large batches stay on torch
+    # float64 small batches go to NumPy too; large float32 batches stay on torch, large
+    # float64 ones go to NumPy where its compiled kernels are (np_gram.COMPILED)
+    from amber_loc.pgo import np_gram
     x64, fx64, f64 = problem(1, 4, seed=4)
     solve_pgo(x64, f64, fx64, opts)
     assert len(calls) == 2
     xb, fxb, fb = problem(solver_mod.NUMPY_MAX_BATCH + 1, 4, seed=4, dtype=torch.float32)
     solve_pgo(xb, fb, fxb, opts)
     assert len(calls) == 2
+    xb, fxb, fb = problem(solver_mod.NUMPY_MAX_BATCH + 1, 4, seed=4)
+    solve_pgo(xb, fb, fxb, opts)
+    assert len(calls) == (3 if np_gram.COMPILED else 2)
+    monkeypatch.setattr(solver_mod, "NUMPY_MAX_BATCH_SPARSE", 1)
+    solve_pgo(xb, fb, fxb, opts)
+    assert len(calls) == (3 if np_gram.COMPILED else 2)
     # differentiable solves stay on torch (gradients flow)
     x0g = x0.clone().requires_grad_(True)
     out = solve_pgo(x0g, factors, fixed, opts, differentiable=True)
@@ -248,3 +256,96 @@ def test_unsupported_factor_falls_back():
     ref = torch_path(x0, [factors[0], custom], fixed, LMOptions(max_iterations=5))
     torch.testing.assert_close(res.x, ref.x)
     assert np.isfinite(res.cost.numpy()).all()
+
+
+def _dense_gram(vals, cols, n):
+    """The dense product the sparse kernel replaces: rows into [J | trash | r], then J^T J."""
+    b, k, d, c1 = vals.shape
+    jac = np.zeros((b, k, d, n + 2))
+    for bi in range(b):
+        for ki in range(k):
+            for p in range(c1 - 1):
+                jac[bi, ki, :, min(cols[bi, ki, p], n)] = vals[bi, ki, :, p]
+            jac[bi, ki, :, n + 1] = vals[bi, ki, :, -1]
+    jac = jac.reshape(b, k * d, n + 2)
+    gram = np.einsum("bri,brj->bij", jac, jac)
+    return gram[:, :n, :n], gram[:, :n, n + 1], gram[:, n + 1, n + 1]
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_sparse_gram_kernel_equals_the_dense_product(compiled):
+    from amber_loc.pgo import np_gram
+    if compiled and not np_gram.COMPILED:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(3)
+    b, k, d, n = 3, 9, 2, 16
+    cols = np.stack([np.stack([rng.choice(n + 3, 8, replace=False) for _ in range(k)])
+                     for _ in range(b)])  # distinct per row; >= n: a fixed pose (dropped)
+    vals = rng.normal(size=(b, k, d, 9))
+    h, g, rr = np.zeros((b, n, n)), np.zeros((b, n)), np.zeros(b)
+    kernel = np_gram.gram_rows if compiled else np_gram._gram_rows
+    kernel(vals, cols, h, g, rr)
+    want = _dense_gram(vals, cols, n)
+    for got, exp in zip((h, g, rr), want):
+        np.testing.assert_allclose(got, exp, rtol=1e-12, atol=1e-12)
+    # empty rows add nothing
+    kernel(vals[:, :0], cols[:, :0], h, g, rr)
+    np.testing.assert_allclose(h, want[0], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+@pytest.mark.parametrize("b", [1, 6])
+def test_sparse_and_dense_numpy_backends_match_torch(monkeypatch, sparse, b):
+    from amber_loc.pgo import np_backend, np_gram
+    monkeypatch.setattr(np_backend, "SPARSE_GRAM", sparse)
+    calls = []
+    real = np_gram.gram_rows
+    monkeypatch.setattr(np_gram, "gram_rows", lambda *a: calls.append(1) or real(*a))
+    x0, fixed, factors = problem(b, 5, seed=11, loss=RobustLoss("huber", 1.5), outliers=0.2)
+    opts = LMOptions(max_iterations=15)
+    assert_same(torch_path(x0, factors, fixed, opts), solve_numpy(x0, factors, fixed, opts))
+    assert bool(calls) == (sparse and np_gram.COMPILED)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("loss", [None, RobustLoss("huber", 0.5), RobustLoss("cauchy", 1.0)])
+@pytest.mark.parametrize("dtype", [F64])
+def test_fused_range_rows_equal_the_generic_rows(compiled, loss, dtype):
+    """np_gram.range_gram (range rows linearized and accumulated in one pass) gives the H, g,
+    cost of the backend's range rows followed by gram_rows, with masked rows and weights."""
+    from amber_loc.pgo import np_backend, np_gram
+    if compiled and not np_gram.COMPILED:
+        pytest.skip("numba not installed")
+    x0, fixed, factors = problem(3, 5, seed=5, dtype=dtype, loss=loss, outliers=0.3,
+                                 masks=True)
+    dt = np.float64 if dtype == F64 else np.float32
+    tol = 1e-13 if dtype == F64 else 2e-5
+    rng_f = next(f for f in factors if type(f).__name__ == "RangeFactor")
+    b, m = x0.shape[:2]
+    colpose = np.where(np.concatenate((fixed.numpy(), np.ones((b, 1), bool)), 1)[..., None],
+                       4 * m, np.arange(4 * (m + 1)).reshape(1, m + 1, 4))
+    grp = np_backend._NpFactor(rng_f, colpose, m, dt)
+    assert grp.fused is not None
+    x = np.concatenate((x0.numpy(), np.zeros((b, 1, 4), dt)), 1)
+    yaw = x[:, None, :, 3]
+    x_cm = np.concatenate((x[..., :3].transpose(0, 2, 1), np.cos(yaw), np.sin(yaw)), 1)
+    cols = grp.cols.reshape(grp.cols.shape[:2] + (8,)).astype(np.int64)
+    n = 4 * m
+    want = [np.zeros((b, n, n), dt), np.zeros((b, n), dt), np.zeros(b, dt)]
+    extra_want, vals = grp.values(x, x_cm)
+    np_gram.gram_rows(vals, cols, *want)
+    got = [np.zeros((b, n, n), dt), np.zeros((b, n), dt), np.zeros(b, dt)]
+    extra = np.zeros(b, dt)
+    kernel = np_gram.range_gram if compiled else _py_range_gram
+    kernel(x_cm, *grp.fused, grp.weight, grp.loss, grp.sqrt_w is not None, cols, *got, extra)
+    for a, w in zip(got, want):
+        np.testing.assert_allclose(a, w, rtol=tol, atol=tol * np.abs(w).max())
+    ref = 0.0 if extra_want is None else extra_want
+    np.testing.assert_allclose(extra, ref, rtol=tol, atol=tol * (np.abs(ref).max() + 1))
+
+
+def _py_range_gram(pose, ends, off, isig, neg, weight, loss, use_w, cols, h, g, rr, extra):
+    from amber_loc.pgo import np_gram
+    kinds = {"none": 0, "huber": 1, "cauchy": 2}
+    np_gram._range_gram(pose, ends, off, isig, neg, weight, kinds[loss.kind], float(loss.scale),
+                        use_w, float(np.finfo(h.dtype).tiny), cols, h, g, rr, extra)

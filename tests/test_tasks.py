@@ -90,3 +90,32 @@ def test_invalid_neighbour_estimates_are_masked():
     nb = obs["robot_0"][16:].reshape(4, 5)
     assert not nb.any()
     assert u.observations()["robot_0"][16:].reshape(4, 5)[:, 4].all()
+
+
+@pytest.mark.parametrize("feasible", [False, True])
+def test_feasible_turns_bound_the_farthest_slot_speed(feasible):
+    """``task.feasible_turns``: the leader's commanded turn rate keeps the farthest slot of a
+    16-robot wedge (9 m out) within ``robot.max_speed``; without it the leader's default
+    turns ask for more."""
+    env = swarm_v0.parallel_env("cluttered_hall", num_robots=16, max_steps=200,
+                                task={"feasible_turns": feasible})
+    obs, _ = env.reset(seed=3)
+    task, cfg = env.unwrapped.task, env.unwrapped.cfg
+    r_max = float(np.linalg.norm(task.slots, axis=1).max())
+    slot_speed = []
+    for _ in range(150):
+        slot_speed.append(task.cmd[0] + r_max * abs(task.cmd[1]))
+        obs, *_ = env.step(scripted_actions(cfg, obs))
+    top = max(slot_speed)
+    if feasible:
+        assert top <= cfg.robot.max_speed + 1e-9
+        assert top > 0.9 * cfg.robot.max_speed  # the cap binds, it does not stop turning
+    else:
+        assert top > 1.2 * cfg.robot.max_speed
+
+
+
+def test_feasible_turns_needs_a_leader_slower_than_the_robots():
+    with pytest.raises(ValueError, match="leader_speed"):
+        swarm_v0.parallel_env("cluttered_hall", task={"feasible_turns": True,
+                                                      "leader_speed": 1.0})

@@ -2,12 +2,14 @@
 
 Robot 0 is the leader. It gets a body-frame velocity command (an operator's joystick: forward
 speed ``leader_speed`` and a slowly varying turn rate of amplitude ``leader_turn``, steered back
-towards the arena centre near the walls, turning at most max(2 leader_turn, 0.3) rad/s) and is
-rewarded for tracking it. Followers 1..N-1 start near and own slots in the leader's frame
-(``shape``: wedge, line, circle or grid, ``spacing`` apart) and are rewarded
-``-min(error, 2 * spacing) / spacing`` with error = distance to their slot. Every robot pays
-``collision_penalty`` per contact. Success: mean slot error below ``tolerance``. The episode
-never terminates early (it truncates at ``max_steps``). Metric ``formation_error`` (m).
+towards the arena centre near the walls, turning at most max(2 leader_turn, 0.3) rad/s; with
+``feasible_turns`` at most as fast as lets the farthest slot move within ``robot.max_speed``,
+:meth:`FormationTask.feasible_turn_rate`) and is rewarded for tracking it. Followers 1..N-1
+start near and own slots in the leader's frame (``shape``: wedge, line, circle or grid,
+``spacing`` apart) and are rewarded ``-min(error, 2 * spacing) / spacing`` with error =
+distance to their slot. Every robot pays ``collision_penalty`` per contact. Success: mean slot
+error below ``tolerance``. The episode never terminates early (it truncates at ``max_steps``).
+Metric ``formation_error`` (m).
 
 Observation extras: (is_leader, commanded forward speed, commanded turn rate) for the leader,
 (0, 0, 0) for followers. The ``own`` block is the agent's pose in the leader's frame.
@@ -84,7 +86,18 @@ class FormationTask(Task):
             cap = max(2.0 * t.leader_turn, 0.3)  # gentle: slots far behind swing with the turn
             w = float(np.clip(1.5 * wrap_angle(home - yaw), -cap, cap))
         w = float(np.clip(w, -self.cfg.robot.max_yaw_rate, self.cfg.robot.max_yaw_rate))
-        return np.array([min(t.leader_speed, self.cfg.robot.max_speed), w])
+        v = min(t.leader_speed, self.cfg.robot.max_speed)
+        if t.feasible_turns:
+            cap = self.feasible_turn_rate(v)
+            w = float(np.clip(w, -cap, cap))
+        return np.array([v, w])
+
+    def feasible_turn_rate(self, speed: float) -> float:
+        """The largest leader turn rate (rad/s) at forward ``speed`` at which the farthest
+        slot, ``r`` from the leader, moves no faster than ``robot.max_speed``:
+        ``(max_speed - speed) / r`` (a slot's speed is at most ``speed + r |w|``)."""
+        r = float(np.linalg.norm(self.slots, axis=1).max())
+        return (self.cfg.robot.max_speed - speed) / r if r > 0 else float("inf")
 
     def slot_world(self, position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
         """(N, 2) world positions of the slots for a leader at position[0], yaw[0]."""

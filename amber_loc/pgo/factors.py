@@ -444,18 +444,38 @@ class RangeFactor(Factor):
 
     def _prepare(self) -> None:
         dt, dev = self.a.dtype, self.a.device
-        self._terms = _offset_terms(torch.stack((self.a, self.b), dim=2))  # each (B, K, 2, 3)
         self._neg_scaled = -(self.measured.unsqueeze(-1) * self.inv_sigma)  # (B, K, 1)
         self._signed_isig = self.inv_sigma.unsqueeze(-1) * torch.tensor(
             [[1.0], [-1.0]], dtype=dt, device=dev)  # (B, K, 2, 1)
         self._tiny = torch.finfo(dt).tiny
-        a1, a2, a3 = _offset_terms(torch.cat((self.a, self.b), dim=1))  # (B, 2K, 3) each
-        self._terms_cm = (a1.transpose(1, 2).contiguous(), a2.transpose(1, 2).contiguous(),
-                          a3.transpose(1, 2).contiguous())  # (B, 3, 2K): slot a in a * K + k
+        # the torch path's offset terms: at first use (the NumPy backend never reads them),
+        # now where the offsets carry gradients (so that the grad mode of construction holds)
+        self._terms_val: tuple[Tensor, Tensor, Tensor] | None = None
+        self._terms_cm_val: tuple[Tensor, Tensor, Tensor] | None = None
+        if self.a.requires_grad or self.b.requires_grad:
+            _ = self._terms, self._terms_cm
         self._isig_cm = self.inv_sigma.transpose(1, 2)  # (B, 1, K)
         self._neg_scaled_cm = self._neg_scaled.transpose(1, 2)
         self._endpoints: tuple[Tensor, tuple[Tensor, Tensor, Tensor], Tensor] | None = None
         self._endpoints_done = False
+
+    @property
+    def _terms(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Offset terms of both ends, each (B, K, 2, 3)."""
+        if self._terms_val is None:
+            self._terms_val = _offset_terms(torch.stack((self.a, self.b), dim=2))
+        return self._terms_val
+
+    @property
+    def _terms_cm(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Component-major offset terms, each (B, 3, 2K): end ``a`` of row k in column
+        ``a * K + k``."""
+        if self._terms_cm_val is None:
+            a1, a2, a3 = _offset_terms(torch.cat((self.a, self.b), dim=1))  # (B, 2K, 3) each
+            self._terms_cm_val = (a1.transpose(1, 2).contiguous(),
+                                  a2.transpose(1, 2).contiguous(),
+                                  a3.transpose(1, 2).contiguous())
+        return self._terms_cm_val
 
     def _endpoint_table(self) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor], Tensor] | None:
         """Distinct row ends (pose, body point) when every problem has the same ones, they are

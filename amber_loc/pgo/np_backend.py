@@ -11,8 +11,13 @@ flat positions of its rows in a dense whitened Jacobian ``[J | trash | r]`` (B, 
 precomputed (the positions never change, so the buffer is never cleared: every iteration writes
 the same entries). Per iteration every factor type is linearized by a few vectorized ops,
 written into the buffer with one fancy assignment, and one (batched) product gives
-:math:`H = J^T J`, :math:`g = J^T r` and :math:`r^T r`. The damped systems are factored and
-solved per problem by LAPACK ``potrf``/``potrs``.
+:math:`H = J^T J`, :math:`g = J^T r` and :math:`r^T r`. Where numba is installed
+(:mod:`amber_loc.pgo.np_gram`) the rows skip the buffer: each row adds its own
+:math:`(4A)^2` products to H (``SPARSE_GRAM``), and range rows, the most numerous, are
+linearized and added in one compiled pass (float64); at 16 views of 16 robots that takes one
+linearization from ~4 ms (torch) to ~1.3 ms (development measurement, line profiler) with the
+same results to rounding. The damped systems are factored and solved per problem by LAPACK
+``potrf``/``potrs``.
 
 :func:`supports` says whether a problem can run here (CPU tensors and the factor types below);
 otherwise the caller uses the torch path.
@@ -29,6 +34,7 @@ import torch
 from scipy.linalg import get_lapack_funcs
 from torch import Tensor
 
+from . import np_gram
 from .factors import (
     BearingFactor,
     Factor,
@@ -80,6 +86,9 @@ def _openblas_threads() -> list[tuple[Any, Any]]:
 # rows touching one free pose as per-pose blocks instead of dense rows: measured slower on the
 # benchmark (the product saved is smaller than the extra ops), kept off
 _SPLIT_SINGLE = False
+# H, g from the rows' own entries (np_gram, compiled) instead of one dense product; module
+# switch for tests and benchmarks (used only where numba is installed)
+SPARSE_GRAM = True
 _SUPPORTED = (PosePrior, PointFactor, RangeFactor, BearingFactor, RelativePositionFactor)
 _NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 
@@ -299,9 +308,16 @@ class _NpFactor:
         self.bidx = np.arange(b)[:, None, None]
         self.range: Any = None
         self.lin: Lin | None = None
+        # range rows for np_gram.range_gram: end poses, offsets, 1 / sigma, -measured / sigma
+        self.fused: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         if isinstance(f, RangeFactor):
             self.range = _range_rows(f, dt)
             end = self.idx.transpose(0, 2, 1).reshape(b, 1, a * k)  # pose of end a * K + k
+            if dt is np.float64:  # (float32 stays on the generic rows: numba would promote)
+                isig = _host(f.inv_sigma, dt)[..., 0]
+                self.fused = (np.ascontiguousarray(end[:, 0], dtype=np.int64),
+                              np.concatenate((_host(f.a, dt), _host(f.b, dt)), axis=1), isig,
+                              np.ascontiguousarray(-(_host(f.measured, dt) * isig)))
             # flat positions in the (B, 5, M + 1) pose table (np.take beats fancy indexing)
             self.take_cm = ((np.arange(b)[:, None, None] * 5 + np.arange(5)[:, None]) * (m + 1)
                             + end).ravel()
@@ -353,10 +369,9 @@ class _NpFactor:
         np.add(base, n + 1, out=flat[..., a4:])
         self.flat = flat.ravel()
 
-    def write(self, xe: np.ndarray, xe_cm: np.ndarray, buf: np.ndarray
-              ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-        """Write the scaled dense rows into ``buf`` (flat); return the robust cost correction
-        (B,) and the single rows' per-pose sums of ``J^T [J r]`` (B, M, 20) and ``r^T r``."""
+    def values(self, xe: np.ndarray, xe_cm: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+        """The robust cost correction (B,) (None: trivial loss) and the scaled rows ``[J | r]``
+        (B, K, d, 4A + 1)."""
         if self.range is not None:
             b = xe_cm.shape[0]
             r, vals = self.range(xe_cm.reshape(-1).take(self.take_cm).reshape(b, 5, -1))
@@ -377,6 +392,13 @@ class _NpFactor:
             extra = 0.5 * (self.weight * rho - wd * s).sum(-1)
         if scale is not None:
             vals = vals * scale
+        return extra, vals
+
+    def write(self, xe: np.ndarray, xe_cm: np.ndarray, buf: np.ndarray
+              ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """Write the scaled dense rows into ``buf`` (flat); return the robust cost correction
+        (B,) and the single rows' per-pose sums of ``J^T [J r]`` (B, M, 20) and ``r^T r``."""
+        extra, vals = self.values(xe, xe_cm)
         if self.all_dense:
             buf[self.flat] = vals.ravel()
             return extra, None, None
@@ -412,13 +434,18 @@ class _NpSystem:
         colpose = np.where(np.concatenate((fixed, np.ones((b, 1), dtype=bool)), axis=1)[..., None],
                            n, np.arange(4 * (m + 1)).reshape(1, m + 1, 4))
         self.groups = [_NpFactor(f, colpose, m, dt) for f in factors]
+        # compiled sparse products (np_gram) where numba is installed and every row is dense
+        self.sparse = SPARSE_GRAM and np_gram.COMPILED and all(g.all_dense for g in self.groups)
+        if self.sparse:
+            self.sparse_cols = [grp.cols.reshape(grp.cols.shape[:2] + (grp.cols.shape[3],))
+                                .astype(np.int64) for grp in self.groups]
         total = sum(grp.dense_rows for grp in self.groups)
         row0 = 0
-        for grp in self.groups:
+        for grp in self.groups if not self.sparse else ():  # buffer positions (dense product)
             grp.place(row0, total, n)
             row0 += grp.dense_rows
         self.rows = total
-        self.buf = np.zeros((b, total, n + 2), dtype=dt)
+        self.buf = np.zeros((b, 0 if self.sparse else total, n + 2), dtype=dt)
         self.buf_flat = self.buf.reshape(-1)
         self.world = np.zeros((b, 1, 4), dtype=dt)
         self.any_range = any(g.range is not None for g in self.groups)
@@ -436,6 +463,8 @@ class _NpSystem:
             xe_cm[:, :3] = xe[..., :3].transpose(0, 2, 1)
             np.cos(xe[..., 3], out=xe_cm[:, 3])
             np.sin(xe[..., 3], out=xe_cm[:, 4])
+        if self.sparse:
+            return self._linearize_sparse(xe, xe_cm)
         extra = per_pose = rr_single = None
         for grp in self.groups:
             e, pp, rs = grp.write(xe, xe_cm, self.buf_flat)
@@ -462,6 +491,34 @@ class _NpSystem:
             h.reshape(b, n * n)[:, self.block_pos] += pp4[..., :4].reshape(b, 16 * self.m)
             g = g + pp4[..., 4].reshape(b, n)
             rr = rr + rr_single
+        if self.fixed_diag is not None:
+            bi, vi = np.divmod(self.fixed_diag, n)
+            h[bi, vi, vi] += 1.0
+        cost = 0.5 * rr if extra is None else 0.5 * rr + extra
+        return h, g, cost.astype(self.dt, copy=False)
+
+    def _linearize_sparse(self, xe: np.ndarray, xe_cm: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`linearize` with :func:`~amber_loc.pgo.np_gram.gram_rows` instead of the
+        dense buffer and its product."""
+        b, n = self.b, self.n
+        h = np.zeros((b, n, n), dtype=self.dt)
+        g = np.zeros((b, n), dtype=self.dt)
+        rr = np.zeros(b, dtype=self.dt)
+        extra = None
+        for grp, cols in zip(self.groups, self.sparse_cols, strict=True):
+            e: np.ndarray | None
+            if grp.fused is not None:  # linearized and accumulated in one compiled pass
+                ends, off, isig, neg = grp.fused
+                acc = np.zeros(b, dtype=self.dt)
+                np_gram.range_gram(xe_cm, ends, off, isig, neg, grp.weight, grp.loss,
+                                   grp.sqrt_w is not None, cols, h, g, rr, acc)
+                e = None if grp.loss.is_trivial else acc
+            else:
+                e, vals = grp.values(xe, xe_cm)
+                np_gram.gram_rows(vals, cols, h, g, rr)
+            if e is not None:
+                extra = e if extra is None else extra + e
         if self.fixed_diag is not None:
             bi, vi = np.divmod(self.fixed_diag, n)
             h[bi, vi, vi] += 1.0

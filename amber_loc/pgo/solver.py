@@ -600,13 +600,28 @@ def _wrap_free(x: Tensor, fixed: Tensor) -> Tensor:
 
 
 NUMPY_MAX_BATCH = 4
+NUMPY_MAX_BATCH_SPARSE = 4096
 NUMPY_DTYPES = (torch.float32, torch.float64)
-"""Non-differentiable CPU solves of at most ``NUMPY_MAX_BATCH`` problems in one of
+"""Non-differentiable CPU solves of at most :func:`numpy_max_batch` problems in one of
 ``NUMPY_DTYPES`` run on the NumPy backend (:mod:`amber_loc.pgo.np_backend`: the same algorithm,
-2-3x faster at B = 1 where torch's per-op overhead dominates; about even with torch at B = 4 and
-16 robots). Near the float64 noise floor (tight tolerances) the two backends' last steps differ
-by summation-order rounding (~1.5e-9 in poses), so a NumPy solve and a torch solve of the same
-problem agree to ~1e-8, not bit for bit."""
+2-3x faster at B = 1 where torch's per-op overhead dominates). With its dense Gram product it is
+about even with torch at B = 4 and 16 robots, so larger batches go to torch
+(``NUMPY_MAX_BATCH``); where numba is installed its sparse products with fused range rows
+(:mod:`amber_loc.pgo.np_gram`, float64) make it faster at every batch size measured (16 views
+of 16 robots: 2.3x the torch solve), and float64 batches up to ``NUMPY_MAX_BATCH_SPARSE`` go
+there (float32 ones, without the fused rows, were about even with torch at B = 64). Near the
+float64 noise floor (tight tolerances) the backends' last steps differ by summation-order
+rounding (~1.5e-9 in poses), so a NumPy solve and a torch solve of the same problem agree to
+~1e-8, not bit for bit."""
+
+
+def numpy_max_batch(dtype: torch.dtype = torch.float64) -> int:
+    """The largest batch of ``dtype`` a non-differentiable CPU solve sends to the NumPy
+    backend."""
+    from . import np_backend, np_gram  # (np_backend imports this module)
+
+    sparse = np_gram.COMPILED and np_backend.SPARSE_GRAM and dtype == torch.float64
+    return NUMPY_MAX_BATCH_SPARSE if sparse else NUMPY_MAX_BATCH
 
 
 def solve_pgo(x0: Tensor, factors: Sequence[Factor], fixed: Tensor | None = None,
@@ -618,7 +633,8 @@ def solve_pgo(x0: Tensor, factors: Sequence[Factor], fixed: Tensor | None = None
     """
     options = options if options is not None else LMOptions()
     fixed = _check_inputs(x0, fixed, list(factors), options)
-    if not differentiable and int(x0.shape[0]) <= NUMPY_MAX_BATCH and x0.dtype in NUMPY_DTYPES:
+    if not differentiable and x0.dtype in NUMPY_DTYPES and \
+            int(x0.shape[0]) <= numpy_max_batch(x0.dtype):
         from . import np_backend  # (imports this module)
 
         if np_backend.supports(x0, factors):  # small CPU solves: NumPy has less per-op overhead

@@ -24,3 +24,4 @@ task:
   shape: wedge
   spacing: 0.8
   leader_speed: 0.25
+  feasible_turns: true  # the 16-robot wedge's outer slots are 9 m from the leader

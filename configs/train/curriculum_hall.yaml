@@ -1,6 +1,8 @@
 # The curriculum's 8 -> 16 stage in the 20 x 20 m cluttered hall, where a 16-robot wedge fits
 # (it does not in the 10 m lab), from agents/checkpoints/curriculum_16.zip. Ground truth in the loop.
-# Measured: 0.40 at 8 and 0.00 at 16 robots after this run (the start scores 0.90 / 0.40).
+# Measured with the hall's turns unbounded (before task.feasible_turns): 0.40 at 8 and 0.00 at
+# 16 robots after this run (the start scored 0.90 / 0.40); with feasible_turns 0.60 / 0.25
+# (the start 0.85 / 0.35; 20 episodes, README).
 name: curriculum_hall
 scenario: cluttered_hall
 env: {max_steps: 200}

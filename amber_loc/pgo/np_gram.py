@@ -1,0 +1,157 @@
+r"""Sparse Gauss-Newton products of whitened factor rows for the NumPy backend.
+
+Each factor row touches at most ``A`` poses; its whitened values ``[J | r]`` occupy ``4A``
+columns of the system (one per pose component; fixed poses and the world frame map to a column
+``>= n``, which is dropped) and the residual. :func:`gram_rows` adds, per problem,
+
+.. math:: H \mathrel{+}= \sum_k J_k^T J_k,\qquad g \mathrel{+}= \sum_k J_k^T r_k,\qquad
+          \rho \mathrel{+}= \sum_k r_k^T r_k
+
+touching only the ``(4A)^2`` entries each row reaches, instead of one dense product of the
+whole (rows x 4M) Jacobian (which at 16 views of 16 robots spends most of its flops on zeros).
+Compiled with numba where it is installed (:data:`COMPILED`); otherwise the same loops would be
+slow Python, so :mod:`amber_loc.pgo.np_backend` keeps its dense product then. The sums are
+those of the dense product in another order: results agree to rounding (~1e-15 relative).
+
+Shapes: ``vals`` (B, K, d, C + 1) with C = 4A (the last entry the residual), ``cols`` (B, K, C)
+integer columns, ``h`` (B, n, n), ``g`` (B, n), ``rr`` (B,), all accumulated in place.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["gram_rows", "range_gram", "COMPILED"]
+
+
+def _add_row(vals: np.ndarray, cols: np.ndarray, b: int, k: int, h: np.ndarray,
+             g: np.ndarray) -> float:
+    """One row ``vals`` (C + 1,) at columns ``cols[b, k]`` (C,) into problem ``b`` of ``h``
+    and ``g``; returns its r^2."""
+    c_n, n = cols.shape[2], h.shape[1]
+    res = vals[c_n]
+    for p in range(c_n):
+        ip = cols[b, k, p]
+        if ip >= n:
+            continue
+        vp = vals[p]
+        g[b, ip] += vp * res
+        for q in range(c_n):
+            iq = cols[b, k, q]
+            if iq < n:
+                h[b, ip, iq] += vp * vals[q]
+    return res * res
+
+
+def _gram_rows(vals: np.ndarray, cols: np.ndarray, h: np.ndarray, g: np.ndarray,
+               rr: np.ndarray) -> None:  # pragma: no cover - compiled (tested via py_func)
+    b_n, k_n, d_n = vals.shape[:3]
+    for b in range(b_n):
+        for k in range(k_n):
+            for e in range(d_n):
+                rr[b] += _add_row(vals[b, k, e], cols, b, k, h, g)
+
+
+def _range_gram(pose: np.ndarray, ends: np.ndarray, off: np.ndarray, isig: np.ndarray,
+                neg: np.ndarray, weight: np.ndarray, kind: int, scale: float, use_w: bool,
+                tiny: float, cols: np.ndarray, h: np.ndarray, g: np.ndarray, rr: np.ndarray,
+                extra: np.ndarray) -> None:  # pragma: no cover - compiled (tested via py_func)
+    b_n, k2 = ends.shape
+    k_n = k2 // 2
+    vals = np.empty(9, dtype=h.dtype)
+    dwx = np.empty(2, dtype=h.dtype)
+    dwy = np.empty(2, dtype=h.dtype)
+    wx = np.empty(2, dtype=h.dtype)
+    wy = np.empty(2, dtype=h.dtype)
+    wz = np.empty(2, dtype=h.dtype)
+    d2 = scale * scale
+    for b in range(b_n):
+        for k in range(k_n):
+            for end in range(2):  # world point and yaw derivative of each end
+                e = end * k_n + k
+                q = ends[b, e]
+                c, sn = pose[b, 3, q], pose[b, 4, q]
+                ox, oy, oz = off[b, e, 0], off[b, e, 1], off[b, e, 2]
+                wx[end] = pose[b, 0, q] + c * ox + sn * -oy
+                wy[end] = pose[b, 1, q] + c * oy + sn * ox
+                wz[end] = pose[b, 2, q] + oz
+                dwx[end] = c * -oy - sn * ox
+                dwy[end] = c * ox - sn * oy
+            dx, dy, dz = wx[0] - wx[1], wy[0] - wy[1], wz[0] - wz[1]
+            dist = np.sqrt(max(dx * dx + dy * dy + dz * dz, tiny))
+            r = neg[b, k] + dist * isig[b, k]
+            t = isig[b, k] / dist
+            ux, uy, uz = dx * t, dy * t, dz * t
+            vals[0], vals[1], vals[2] = ux, uy, uz
+            vals[3] = ux * dwx[0] + uy * dwy[0]
+            vals[4], vals[5], vals[6] = -ux, -uy, -uz
+            vals[7] = -(ux * dwx[1] + uy * dwy[1])
+            vals[8] = r
+            w = weight[b, k]
+            sc = 1.0
+            if kind == 0:
+                if use_w:
+                    sc = np.sqrt(w)
+            else:
+                s2 = r * r
+                if kind == 1:  # huber
+                    if s2 <= d2:
+                        rho, drho = s2, 1.0
+                    else:
+                        root = np.sqrt(s2)
+                        rho, drho = 2.0 * scale * root - d2, scale / root
+                else:  # cauchy
+                    tt = s2 / d2
+                    rho, drho = d2 * np.log1p(tt), 1.0 / (1.0 + tt)
+                wd = w * drho
+                sc = np.sqrt(wd) if wd > 0 else 0.0
+                extra[b] += 0.5 * (w * rho - wd * s2)
+            for p in range(9):
+                vals[p] *= sc
+            rr[b] += _add_row(vals, cols, b, k, h, g)
+
+
+def _compile(fn: Any) -> Any:
+    """``fn`` compiled by numba (at its first call, cached on disk), or None."""
+    try:
+        from numba import njit
+    except ImportError:  # pragma: no cover - depends on the environment
+        return None
+    return njit(cache=True, nogil=True)(fn)
+
+
+_ADD_ROW = _compile(_add_row)  # first: the kernels below call it by its global name
+if _ADD_ROW is not None:
+    _add_row = _ADD_ROW
+_COMPILED_KERNEL = _compile(_gram_rows)
+COMPILED = _COMPILED_KERNEL is not None
+"""True where numba is importable and :func:`gram_rows` runs compiled."""
+_KERNEL: Any = _COMPILED_KERNEL if COMPILED else _gram_rows
+_RANGE_KERNEL: Any = _compile(_range_gram) if COMPILED else _range_gram
+_LOSS_KINDS = {"none": 0, "huber": 1, "cauchy": 2}
+
+
+def range_gram(pose: np.ndarray, ends: np.ndarray, off: np.ndarray, isig: np.ndarray,
+               neg: np.ndarray, weight: np.ndarray, loss: Any, use_w: bool, cols: np.ndarray,
+               h: np.ndarray, g: np.ndarray, rr: np.ndarray, extra: np.ndarray) -> None:
+    """Range rows linearized and accumulated in one pass: the rows of
+    :func:`amber_loc.pgo.np_backend._range_rows`, robust-weighted as its ``values``, then as
+    :func:`gram_rows`. ``pose`` (B, 5, M + 1) the (x, y, z, cos, sin) of every pose (world
+    last), ``ends`` (B, 2K) the pose of each row end (end ``a * K + k``), ``off`` (B, 2K, 3)
+    their body offsets, ``isig``, ``neg`` (= -measured / sigma), ``weight`` (B, K), ``use_w``
+    (trivial loss: scale rows by sqrt(weight)), ``cols`` (B, K, 8); ``extra`` (B,) collects the
+    robust cost correction. Used for float64 only: in float32 numba would promote part of
+    the arithmetic to float64 (its constants are float64), and the rows would no longer be
+    the NumPy backend's to rounding."""
+    _RANGE_KERNEL(pose, ends, off, isig, neg, weight, _LOSS_KINDS[loss.kind], float(loss.scale),
+                  bool(use_w), float(np.finfo(h.dtype).tiny), cols, h, g, rr, extra)
+
+
+def gram_rows(vals: np.ndarray, cols: np.ndarray, h: np.ndarray, g: np.ndarray,
+              rr: np.ndarray) -> None:
+    """Accumulate the rows' :math:`J^T J`, :math:`J^T r` and :math:`r^T r` into ``h``, ``g``,
+    ``rr`` (see the module docstring for shapes)."""
+    assert vals.ndim == 4 and cols.shape == vals.shape[:2] + (vals.shape[3] - 1,)
+    _KERNEL(np.ascontiguousarray(vals), np.ascontiguousarray(cols, dtype=np.int64), h, g, rr)
