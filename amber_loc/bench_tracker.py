@@ -67,6 +67,7 @@ def run_tracker_bench(robots: Seq[int] = (4, 8, 12, 16), frames: int = 40, warmu
         rows += [{"robots": int(n), "module": k, "ms": v} for k, v in res.items()]
         base = _time_tracker(PGOTracker(), fr, warmup)
         rows.append({"robots": int(n), "module": "pgo-total", "ms": base["total"]})
+    from .pgo import np_gram
     return {"results": rows, "checkpoint": path or "random init (no checkpoint)",
             "frames": frames, "warmup": warmup, "threads": torch.get_num_threads(),
-            "target_ms_16_robots": 20.0}
+            "pgo_compiled_kernels": np_gram.COMPILED, "target_ms_16_robots": 20.0}

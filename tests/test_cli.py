@@ -24,6 +24,20 @@ def test_bench_env_json(tmp_path):
     assert res["ratio_amber16_over_mpe2_10"] > 0
 
 
+def test_bench_tracker_json(tmp_path):
+    """``amber bench tracker`` (Table IV): every module and the total per robot count, the PGO
+    tracker on the same frames, and the solver path recorded."""
+    out = tmp_path / "tracker.json"
+    assert cli_main(["bench", "tracker", "--robots", "3", "--frames", "8", "--json",
+                     str(out)]) == 0
+    res = json.loads(out.read_text())
+    modules = {r["module"] for r in res["results"] if r["robots"] == 3}
+    assert {"gru", "problem", "cpgo", "egat", "rpgo", "total", "pgo-total"} <= modules
+    ms = {r["module"]: r["ms"] for r in res["results"]}
+    assert all(v > 0 for v in ms.values()) and ms["total"] >= ms["egat"]
+    assert isinstance(res["pgo_compiled_kernels"], bool)
+
+
 def test_demo_writes_gif_png_and_summary(tmp_path):
     summary = demo_main(steps=12, out_dir=tmp_path, gif_every=3)
     gif = Image.open(tmp_path / "demo.gif")

@@ -309,3 +309,26 @@ def test_edge_gat_conv_planned_path_equals_plain():
         fast = conv(x_src, x_dst, ei, ea, plan=plan)
     torch.testing.assert_close(fast, plain, atol=1e-5, rtol=1e-5)
     assert (fast[3] == 0).all()
+
+
+def test_compiled_gauss_newton_hint_sums_equal_the_bincount_ones(env_graphs, monkeypatch):
+    """The compiled sums of the EGAT input hint (np_gram.row_blocks) run in the bincount's
+    order: the same step and standard deviation bit for bit."""
+    from amber_loc.nn import egat_graph
+    from amber_loc.pgo import np_gram
+    if not np_gram.COMPILED:
+        pytest.skip("numba not installed")
+    calls = []
+    real = egat_graph._batched_gn_hint
+    monkeypatch.setattr(egat_graph, "_batched_gn_hint", lambda *a: calls.append(a) or real(*a))
+    _, probs = env_graphs
+    for group in (probs, _view_problems()):
+        graphs_from_problems(group)
+    assert calls
+    for args in calls:
+        fast = real(*args)
+        monkeypatch.setattr(np_gram, "COMPILED", False)
+        slow = real(*args)
+        monkeypatch.setattr(np_gram, "COMPILED", True)
+        for a, b in zip(fast, slow):
+            assert np.array_equal(a, b)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from amber_loc.pgo import np_gram
 from amber_loc.problem import Problem
 
 __all__ = ["graph_from_problem", "graphs_from_problems", "batch_graphs", "gauss_newton_hint",
@@ -266,18 +267,13 @@ def _offsets(counts: np.ndarray) -> np.ndarray:
     return np.concatenate(([0], np.cumsum(counts)[:-1])).astype(np.int64)
 
 
-def _batched_gn_hint(prior: np.ndarray, cov: np.ndarray, obs_flags: np.ndarray,
-                     rng: dict[str, np.ndarray], brg: dict[str, np.ndarray]
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`gauss_newton_hint` of concatenated problems (indices already shifted to the
-    concatenated Base rows); the same operations in the same order per row."""
-    b = prior.shape[0]
-    # every term's (row, entry) positions and values, summed by one bincount in the order
-    # np.add.at of gauss_newton_hint adds them (ranges' i sides, j sides, then bearings)
-    h_idx: list[np.ndarray] = []
-    h_val: list[np.ndarray] = []
-    g_idx: list[np.ndarray] = []
-    g_val: list[np.ndarray] = []
+def _hint_terms(prior: np.ndarray, rng: dict[str, np.ndarray], brg: dict[str, np.ndarray]
+                ) -> tuple[list[tuple[np.ndarray, ...]], tuple[np.ndarray, ...] | None]:
+    """The hint's terms in the order :func:`gauss_newton_hint` adds them: per range side
+    (i sides, then j sides to other robots) its rows' Base index, Jacobian (R, 4), weight and
+    weighted residual; then the bearings' target, 3x3 information and right-hand side (or
+    None)."""
+    sides: list[tuple[np.ndarray, ...]] = []
     i, j = rng["i"], rng["j"]
     if i.size:
         to_fixed = rng["to_fixed"]
@@ -285,21 +281,52 @@ def _batched_gn_hint(prior: np.ndarray, cov: np.ndarray, obs_flags: np.ndarray,
                                                     rng["value"], rng["sigma"])
         wr = w * res
         sel = ~to_fixed
-        for idx, jac, ww, wwr in ((i, jac_i, w, wr), (jj[sel], jac_j[sel], w[sel], wr[sel])):
-            h_idx.append(idx[:, None] * 16 + np.arange(16))
-            h_val.append((ww[:, None, None] * jac[:, :, None] * jac[:, None, :]).reshape(-1, 16))
-            g_idx.append(idx[:, None] * 4 + np.arange(4))
-            g_val.append(wwr[:, None] * jac)
+        sides = [(i, jac_i, w, wr), (jj[sel], jac_j[sel], w[sel], wr[sel])]
     sel = brg["tgt"] >= 0
-    if sel.any():
-        ob, tg = brg["obs"][sel], brg["tgt"][sel]
-        info, rhs = _bearing_info(prior, ob, tg, brg["vec"][sel])
+    if not sel.any():
+        return sides, None
+    ob, tg = brg["obs"][sel], brg["tgt"][sel]
+    info, rhs = _bearing_info(prior, ob, tg, brg["vec"][sel])
+    return sides, (tg, info, rhs)
+
+
+def _batched_gn_hint(prior: np.ndarray, cov: np.ndarray, obs_flags: np.ndarray,
+                     rng: dict[str, np.ndarray], brg: dict[str, np.ndarray]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gauss_newton_hint` of concatenated problems (indices already shifted to the
+    concatenated Base rows); the same operations in the same order per row. The sums run in
+    compiled loops where numba is installed (:func:`~amber_loc.pgo.np_gram.row_blocks`),
+    else in one ``np.bincount``: the same values bit for bit (both add in term order)."""
+    b = prior.shape[0]
+    sides, bearings = _hint_terms(prior, rng, brg)
+    h: np.ndarray
+    g: np.ndarray
+    if np_gram.COMPILED:
+        h, g = np.zeros((b, 4, 4)), np.zeros((b, 4))
+        for idx, jac, ww, wwr in sides:
+            np_gram.row_blocks(idx, jac, ww, wwr, h, g)
+        if bearings is not None:
+            tg, info, rhs = bearings
+            np.add.at(h[:, :3, :3], tg, info.reshape(-1, 3, 3))
+            np.add.at(g[:, :3], tg, rhs)
+        return _hint_step(h, g, cov, obs_flags)
+    # every term's (row, entry) positions and values, summed by one bincount in the order
+    # np.add.at of gauss_newton_hint adds them (ranges' i sides, j sides, then bearings)
+    h_idx: list[np.ndarray] = []
+    h_val: list[np.ndarray] = []
+    g_idx: list[np.ndarray] = []
+    g_val: list[np.ndarray] = []
+    for idx, jac, ww, wwr in sides:
+        h_idx.append(idx[:, None] * 16 + np.arange(16))
+        h_val.append((ww[:, None, None] * jac[:, :, None] * jac[:, None, :]).reshape(-1, 16))
+        g_idx.append(idx[:, None] * 4 + np.arange(4))
+        g_val.append(wwr[:, None] * jac)
+    if bearings is not None:
+        tg, info, rhs = bearings
         h_idx.append(tg[:, None] * 16 + np.array([0, 1, 2, 4, 5, 6, 8, 9, 10]))
         h_val.append(info.reshape(-1, 9))
         g_idx.append(tg[:, None] * 4 + np.arange(3))
         g_val.append(rhs)
-    h: np.ndarray
-    g: np.ndarray
     if h_idx:
         h = np.bincount(np.concatenate([x.ravel() for x in h_idx]),
                         np.concatenate([x.ravel() for x in h_val]), b * 16).reshape(b, 4, 4)
@@ -307,6 +334,12 @@ def _batched_gn_hint(prior: np.ndarray, cov: np.ndarray, obs_flags: np.ndarray,
                         np.concatenate([x.ravel() for x in g_val]), b * 4).reshape(b, 4)
     else:
         h, g = np.zeros((b, 4, 4)), np.zeros((b, 4))
+    return _hint_step(h, g, cov, obs_flags)
+
+
+def _hint_step(h: np.ndarray, g: np.ndarray, cov: np.ndarray, obs_flags: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The clipped Gauss-Newton step and its standard deviations from the sums ``h``, ``g``."""
     cov = cov + 1e-9 * np.eye(4)
     info_m = h + np.linalg.inv(cov) + np.where(obs_flags, 0.0, 1e6)[:, :, None] * np.eye(4)[None]
     step = np.linalg.solve(info_m, g[..., None])[..., 0] * obs_flags

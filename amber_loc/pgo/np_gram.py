@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["gram_rows", "range_gram", "COMPILED"]
+__all__ = ["gram_rows", "range_gram", "row_blocks", "COMPILED"]
 
 
 def _add_row(vals: np.ndarray, cols: np.ndarray, b: int, k: int, h: np.ndarray,
@@ -113,6 +113,17 @@ def _range_gram(pose: np.ndarray, ends: np.ndarray, off: np.ndarray, isig: np.nd
             rr[b] += _add_row(vals, cols, b, k, h, g)
 
 
+def _row_blocks(idx: np.ndarray, jac: np.ndarray, w: np.ndarray, wr: np.ndarray,
+                h: np.ndarray, g: np.ndarray) -> None:  # pragma: no cover - compiled
+    for r in range(idx.shape[0]):
+        t = idx[r]
+        for a in range(jac.shape[1]):
+            wa = w[r] * jac[r, a]
+            for c in range(jac.shape[1]):
+                h[t, a, c] += wa * jac[r, c]
+            g[t, a] += wr[r] * jac[r, a]
+
+
 def _compile(fn: Any) -> Any:
     """``fn`` compiled by numba (at its first call, cached on disk), or None."""
     try:
@@ -130,7 +141,18 @@ COMPILED = _COMPILED_KERNEL is not None
 """True where numba is importable and :func:`gram_rows` runs compiled."""
 _KERNEL: Any = _COMPILED_KERNEL if COMPILED else _gram_rows
 _RANGE_KERNEL: Any = _compile(_range_gram) if COMPILED else _range_gram
+_ROW_BLOCKS_KERNEL: Any = _compile(_row_blocks) if COMPILED else _row_blocks
 _LOSS_KINDS = {"none": 0, "huber": 1, "cauchy": 2}
+
+
+def row_blocks(idx: np.ndarray, jac: np.ndarray, w: np.ndarray, wr: np.ndarray, h: np.ndarray,
+               g: np.ndarray) -> None:
+    """Per row ``r`` (in order): ``h[idx[r]] += (w[r] jac[r]) jac[r]^T`` and ``g[idx[r]] +=
+    wr[r] jac[r]``, with ``idx`` (R,), ``jac`` (R, D), ``w``, ``wr`` (R,), ``h`` (P, D, D),
+    ``g`` (P, D) float64. The sums run in row order, as ``np.bincount`` of the same terms
+    would (bit for bit)."""
+    _ROW_BLOCKS_KERNEL(np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(jac),
+                       np.ascontiguousarray(w), np.ascontiguousarray(wr), h, g)
 
 
 def range_gram(pose: np.ndarray, ends: np.ndarray, off: np.ndarray, isig: np.ndarray,
