@@ -15,6 +15,10 @@ those of the dense product in another order: results agree to rounding (~1e-15 r
 
 Shapes: ``vals`` (B, K, d, C + 1) with C = 4A (the last entry the residual), ``cols`` (B, K, C)
 integer columns, ``h`` (B, n, n), ``g`` (B, n), ``rr`` (B,), all accumulated in place.
+
+Also here: :func:`range_gram`, range rows (the most numerous) linearized, robust-weighted and
+accumulated in one pass, and :func:`row_blocks`, per-row 4x4 blocks summed per index in row
+order (EGAT's Gauss-Newton input hint, :mod:`amber_loc.nn.egat_graph`).
 """
 
 from __future__ import annotations
