@@ -40,11 +40,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluate import DEFAULT_POLICY, evaluate, plot_results
+    from .evaluate import DEFAULT_POLICY, evaluate, parse_env_overrides, plot_results
     robots = [int(x) for x in _split(args.robots)] if args.robots else None
     res = evaluate(args.policy or DEFAULT_POLICY, _split(args.trackers), episodes=args.episodes,
                    robots=robots, scenario=args.scenario, seed=args.seed,
-                   max_steps=args.max_steps, progress=not args.quiet)
+                   max_steps=args.max_steps, progress=not args.quiet,
+                   env=parse_env_overrides(args.env or []))
     if args.plots:
         plot_results(res, args.plots)
     _write_json(res, args.json)
@@ -77,6 +78,9 @@ def add_agent_commands(sub: Any, bench_sub: Any) -> None:
     e.add_argument("--scenario", default="cluttered_lab")
     e.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i")
     e.add_argument("--max-steps", type=int, default=None)
+    e.add_argument("--env", action="append", metavar="KEY=VALUE",
+                   help="env config override by dotted path, repeatable "
+                        "(e.g. task.feasible_turns=false)")
     e.add_argument("--json", default=None)
     e.add_argument("--plots", default=None, help="directory for success PNGs")
     e.add_argument("--quiet", action="store_true")

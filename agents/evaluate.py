@@ -34,7 +34,8 @@ from amber_loc.wrappers import LocalizationWrapper
 from .vec_env import pad_observations
 
 __all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
-           "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner", "ScriptedRunner"]
+           "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner", "ScriptedRunner",
+           "parse_env_overrides"]
 
 DEFAULT_POLICY = str(Path(__file__).resolve().parent / "checkpoints" / "formation_oracle.zip")
 Z95 = 1.959963984540054
@@ -156,17 +157,33 @@ def run_episode(runner: PolicyRunner | ScriptedRunner, env: LocalizationWrapper,
             "collisions": coll, "rmse_m": float(np.sqrt(np.mean(sq))) if sq else float("nan")}
 
 
+def parse_env_overrides(items: list[str]) -> dict[str, Any]:
+    """``["task.feasible_turns=false", "uwb.noise_std=0.2"]`` -> env keyword overrides
+    (dotted paths of :class:`~amber_env.config.EnvConfig`; values parsed as YAML scalars)."""
+    import yaml
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"env override {item!r} is not KEY=VALUE (e.g. "
+                             f"task.feasible_turns=false)")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
 def _make_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int, spec: str,
-              seed: int, max_steps: int | None) -> LocalizationWrapper:
+              seed: int, max_steps: int | None,
+              env: dict[str, Any] | None = None) -> LocalizationWrapper:
     name, kw = parse_tracker(spec)
     env_kw = runner.env_overrides()
     task = dict(env_kw.pop("task", {}) or {})
     task["neighbours"] = runner.k_max
     if max_steps is not None:
         env_kw["max_steps"] = max_steps
-    env = swarm_v0.parallel_env(scenario, num_robots=robots, task=task, **env_kw)
-    runner.prepare(env)
-    return LocalizationWrapper(env, name, covariance_features=runner.cov, seed=seed, **kw)
+    env_kw.update(env or {})  # the caller's overrides last (dotted paths merge into sections)
+    par = swarm_v0.parallel_env(scenario, num_robots=robots, task=task, **env_kw)
+    runner.prepare(par)
+    return LocalizationWrapper(par, name, covariance_features=runner.cov, seed=seed, **kw)
 
 
 def _summarize(runner: PolicyRunner | ScriptedRunner, spec: str, robots: int,
@@ -183,8 +200,10 @@ def _summarize(runner: PolicyRunner | ScriptedRunner, spec: str, robots: int,
 
 def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
              robots: list[int] | None = None, scenario: str = "cluttered_lab", seed: int = 1000,
-             max_steps: int | None = None, progress: bool = False) -> dict[str, Any]:
-    """Evaluate ``policy`` under every tracker spec and robot count; see the module doc."""
+             max_steps: int | None = None, progress: bool = False,
+             env: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Evaluate ``policy`` under every tracker spec and robot count; see the module doc.
+    ``env``: env config overrides by dotted path (``{"task.feasible_turns": False}``)."""
     import torch
     torch.set_num_threads(1)
     if episodes < 1:
@@ -196,8 +215,8 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
     for n in robots or [4]:
         for spec in trackers:
             t0 = time.perf_counter()
-            env = _make_env(runner, scenario, n, spec, seed, max_steps)
-            rows = [run_episode(runner, env, seed + e) for e in range(episodes)]
+            wrapped = _make_env(runner, scenario, n, spec, seed, max_steps, env)
+            rows = [run_episode(runner, wrapped, seed + e) for e in range(episodes)]
             res = _summarize(runner, spec, n, rows)
             res["wall_s"] = time.perf_counter() - t0
             results.append(res)
@@ -206,7 +225,10 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
                       f"{res['success_rate']:.2f} [{res['success_ci95'][0]:.2f}, "
                       f"{res['success_ci95'][1]:.2f}] return={res['return']:.1f} "
                       f"rmse={res['rmse_m']:.3f} m ({res['wall_s']:.0f} s)", flush=True)
-    return {"scenario": scenario, "seed": seed, "results": results}
+    out: dict[str, Any] = {"scenario": scenario, "seed": seed, "results": results}
+    if env:
+        out["env_overrides"] = dict(env)
+    return out
 
 
 def plot_results(res: dict[str, Any], out_dir: str | Path) -> list[Path]:

@@ -15,7 +15,13 @@ from agents.callbacks import (
     value_parameter_names,
 )
 from agents.config import TrainConfig, load_train_config
-from agents.evaluate import evaluate, mean_interval, parse_tracker, wilson_interval
+from agents.evaluate import (
+    evaluate,
+    mean_interval,
+    parse_env_overrides,
+    parse_tracker,
+    wilson_interval,
+)
 from agents.policy import NeighbourSetExtractor
 from agents.train import make_env_fn, make_model, make_vec_env, train
 from agents.vec_env import SwarmVecEnv, obs_dim
@@ -201,3 +207,24 @@ def test_scripted_baseline_policy_runs_on_estimates():
     oracle, noisy = res["results"]
     assert oracle["policy"] == "scripted" and oracle["rmse_m"] == pytest.approx(0.0, abs=1e-9)
     assert oracle["return"] > noisy["return"] + 10
+
+
+def test_evaluate_env_overrides_reach_the_env(tmp_path):
+    """``amber evaluate --env KEY=VALUE``: dotted config overrides, parsed as YAML scalars, reach
+    the evaluated env (a 1 m UWB noise makes PGO's RMSE grow) and the JSON; bad ones raise."""
+    assert parse_env_overrides(["task.feasible_turns=false", "uwb.noise_std=0.2"]) == {
+        "task.feasible_turns": False, "uwb.noise_std": 0.2}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_env_overrides(["task.feasible_turns"])
+    kw = dict(episodes=1, robots=[3], max_steps=30, scenario="anchored_lab")
+    base = evaluate("scripted", ["pgo"], **kw)
+    noisy = evaluate("scripted", ["pgo"], env={"uwb.noise_std": 1.0}, **kw)
+    assert noisy["env_overrides"] == {"uwb.noise_std": 1.0} and "env_overrides" not in base
+    assert noisy["results"][0]["rmse_m"] > base["results"][0]["rmse_m"] + 0.1
+    with pytest.raises(ValueError, match="no_such_field"):
+        evaluate("scripted", ["oracle"], env={"task.no_such_field": 1}, **kw)
+    out = tmp_path / "ev.json"
+    assert cli_main(["evaluate", "--policy", "scripted", "--trackers", "oracle", "--episodes",
+                     "1", "--robots", "2", "--max-steps", "5", "--env",
+                     "task.feasible_turns=true", "--json", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["env_overrides"] == {"task.feasible_turns": True}
