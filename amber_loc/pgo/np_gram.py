@@ -129,12 +129,16 @@ def _row_blocks(idx: np.ndarray, jac: np.ndarray, w: np.ndarray, wr: np.ndarray,
 
 
 def _compile(fn: Any) -> Any:
-    """``fn`` compiled by numba (at its first call, cached on disk), or None."""
+    """``fn`` compiled by numba (at its first call, cached on disk where numba finds a
+    writable cache directory, else not cached), or None without numba."""
     try:
         from numba import njit
     except ImportError:  # pragma: no cover - depends on the environment
         return None
-    return njit(cache=True, nogil=True)(fn)
+    try:
+        return njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # pragma: no cover - no writable cache location (read-only install)
+        return njit(cache=False, nogil=True)(fn)
 
 
 _ADD_ROW = _compile(_add_row)  # first: the kernels below call it by its global name
