@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from amber_env import swarm_v0
+from amber_env.config import TaskConfig
 from amber_loc.wrappers import LocalizationWrapper
 
 from .vec_env import pad_observations
@@ -63,17 +64,23 @@ def mean_interval(x: np.ndarray, z: float = Z95) -> tuple[float, float, float]:
     return m, m - half, m + half
 
 
+def _key_values(items: list[str], what: str) -> dict[str, Any]:
+    """``["key=value", ...]`` -> dict, values parsed as YAML scalars; ``what`` names the
+    source in the error."""
+    import yaml
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"{what}: {item!r} is not key=value")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
 def parse_tracker(spec: str) -> tuple[str, dict[str, Any]]:
     """``"name:key=value:..."`` -> (name, kwargs); values parsed as YAML scalars."""
-    import yaml
     name, *opts = spec.split(":")
-    kwargs: dict[str, Any] = {}
-    for o in opts:
-        if "=" not in o:
-            raise ValueError(f"tracker spec {spec!r}: option {o!r} is not key=value")
-        k, v = o.split("=", 1)
-        kwargs[k] = yaml.safe_load(v)
-    return name, kwargs
+    return name, _key_values(opts, f"tracker spec {spec!r}: option")
 
 
 class PolicyRunner:
@@ -114,7 +121,7 @@ class ScriptedRunner:
 
     def __init__(self) -> None:
         self.path = Path("scripted")
-        self.k_max, self.cov = 4, False  # the task's default neighbour count, no covariances
+        self.k_max, self.cov = TaskConfig().neighbours, False  # the task's default count
         self.meta: dict[str, Any] = {}
         self.cfg: Any = None
 
@@ -160,15 +167,7 @@ def run_episode(runner: PolicyRunner | ScriptedRunner, env: LocalizationWrapper,
 def parse_env_overrides(items: list[str]) -> dict[str, Any]:
     """``["task.feasible_turns=false", "uwb.noise_std=0.2"]`` -> env keyword overrides
     (dotted paths of :class:`~amber_env.config.EnvConfig`; values parsed as YAML scalars)."""
-    import yaml
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"env override {item!r} is not KEY=VALUE (e.g. "
-                             f"task.feasible_turns=false)")
-        out[key.strip()] = yaml.safe_load(value)
-    return out
+    return _key_values(items, "env override (KEY=VALUE, e.g. task.feasible_turns=false)")
 
 
 def _make_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int, spec: str,

@@ -58,6 +58,7 @@ class FormationTask(Task):
         super().__init__(cfg)
         t = cfg.task
         self.slots = formation_slots(t.shape, self.n, t.spacing)
+        self.slot_radius = float(np.linalg.norm(self.slots, axis=1).max())  # farthest slot
         self.phase = 0.0
         self.cmd = np.zeros(2)
 
@@ -94,9 +95,9 @@ class FormationTask(Task):
 
     def feasible_turn_rate(self, speed: float) -> float:
         """The largest leader turn rate (rad/s) at forward ``speed`` at which the farthest
-        slot, ``r`` from the leader, moves no faster than ``robot.max_speed``:
+        slot, ``r = slot_radius`` from the leader, moves no faster than ``robot.max_speed``:
         ``(max_speed - speed) / r`` (a slot's speed is at most ``speed + r |w|``)."""
-        r = float(np.linalg.norm(self.slots, axis=1).max())
+        r = self.slot_radius
         return (self.cfg.robot.max_speed - speed) / r if r > 0 else float("inf")
 
     def slot_world(self, position: np.ndarray, yaw: np.ndarray) -> np.ndarray:

@@ -261,16 +261,22 @@ def _linearizer(f: Factor, dt: Any) -> Lin:
     raise NotImplementedError(type(f).__name__)
 
 
+def _range_consts(f: RangeFactor, dt: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A range factor's per-row constants on the host: the body offsets of both ends (B, 2K,
+    3) (end ``a * K + k``), 1 / sigma and -measured / sigma (B, K)."""
+    off = np.concatenate((_host(f.a, dt), _host(f.b, dt)), axis=1)
+    isig = _host(f.inv_sigma, dt)[..., 0]
+    return off, isig, np.ascontiguousarray(-(_host(f.measured, dt) * isig))
+
+
 def _range_rows(f: RangeFactor, dt: Any) -> Lin:
     """Component-major :class:`RangeFactor` rows: ``rows(p)`` with ``p`` (B, 5, 2K) the
     ``(x, y, z, cos yaw, sin yaw)`` of the pose of each end (end ``a * K + k``) gives the residual
     (B, K, 1) and ``[J_i | J_j | r]`` (B, K, 1, 9)."""
     k = f.num_rows
-    off = np.concatenate((_host(f.a, dt), _host(f.b, dt)), axis=1)  # (B, 2K, 3): end a*K + k
+    off, isig, neg = _range_consts(f, dt)
     a1, a2, a3 = (np.ascontiguousarray(t.transpose(0, 2, 1)) for t in _offset_terms(off))
     a1xy, a2xy = a1[:, :2], a2[:, :2]  # (B, 2, 2K); the yaw derivative has no z
-    isig = _host(f.inv_sigma, dt)[..., 0]  # (B, K)
-    neg = -(_host(f.measured, dt) * isig)
     tiny = dt(np.finfo(dt).tiny)
 
     def rows(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -314,10 +320,8 @@ class _NpFactor:
             self.range = _range_rows(f, dt)
             end = self.idx.transpose(0, 2, 1).reshape(b, 1, a * k)  # pose of end a * K + k
             if dt is np.float64:  # (float32 stays on the generic rows: numba would promote)
-                isig = _host(f.inv_sigma, dt)[..., 0]
                 self.fused = (np.ascontiguousarray(end[:, 0], dtype=np.int64),
-                              np.concatenate((_host(f.a, dt), _host(f.b, dt)), axis=1), isig,
-                              np.ascontiguousarray(-(_host(f.measured, dt) * isig)))
+                              *_range_consts(f, dt))
             # flat positions in the (B, 5, M + 1) pose table (np.take beats fancy indexing)
             self.take_cm = ((np.arange(b)[:, None, None] * 5 + np.arange(5)[:, None]) * (m + 1)
                             + end).ravel()
@@ -491,8 +495,13 @@ class _NpSystem:
             h.reshape(b, n * n)[:, self.block_pos] += pp4[..., :4].reshape(b, 16 * self.m)
             g = g + pp4[..., 4].reshape(b, n)
             rr = rr + rr_single
+        return self._finish(h, g, rr, extra)
+
+    def _finish(self, h: np.ndarray, g: np.ndarray, rr: np.ndarray, extra: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unit diagonal for fixed poses, and the cost from r^T r and the robust correction."""
         if self.fixed_diag is not None:
-            bi, vi = np.divmod(self.fixed_diag, n)
+            bi, vi = np.divmod(self.fixed_diag, self.n)
             h[bi, vi, vi] += 1.0
         cost = 0.5 * rr if extra is None else 0.5 * rr + extra
         return h, g, cost.astype(self.dt, copy=False)
@@ -519,11 +528,7 @@ class _NpSystem:
                 np_gram.gram_rows(vals, cols, h, g, rr)
             if e is not None:
                 extra = e if extra is None else extra + e
-        if self.fixed_diag is not None:
-            bi, vi = np.divmod(self.fixed_diag, n)
-            h[bi, vi, vi] += 1.0
-        cost = 0.5 * rr if extra is None else 0.5 * rr + extra
-        return h, g, cost.astype(self.dt, copy=False)
+        return self._finish(h, g, rr, extra)
 
 
 def _damped_step(h: np.ndarray, g: np.ndarray, diag: np.ndarray, dmp: np.ndarray, lam: float,

@@ -128,28 +128,31 @@ def _row_blocks(idx: np.ndarray, jac: np.ndarray, w: np.ndarray, wr: np.ndarray,
             g[t, a] += wr[r] * jac[r, a]
 
 
-def _compile(fn: Any) -> Any:
-    """``fn`` compiled by numba (at its first call, cached on disk where numba finds a
-    writable cache directory, else not cached), or None without numba."""
+_njit: Any
+try:  # an optional accelerator: nothing is compiled until a kernel's first call
+    from numba import njit as _njit
+except ImportError:  # pragma: no cover - depends on the environment
+    _njit = None
+
+COMPILED: bool = _njit is not None
+"""True where numba is importable and the kernels run compiled."""
+
+
+def _jit(fn: Any) -> Any:
+    """``fn`` compiled by numba (cached on disk where numba finds a writable cache directory),
+    or ``fn`` itself without numba."""
+    if _njit is None:  # pragma: no cover - depends on the environment
+        return fn
     try:
-        from numba import njit
-    except ImportError:  # pragma: no cover - depends on the environment
-        return None
-    try:
-        return njit(cache=True, nogil=True)(fn)
+        return _njit(cache=True, nogil=True)(fn)
     except RuntimeError:  # pragma: no cover - no writable cache location (read-only install)
-        return njit(cache=False, nogil=True)(fn)
+        return _njit(cache=False, nogil=True)(fn)
 
 
-_ADD_ROW = _compile(_add_row)  # first: the kernels below call it by its global name
-if _ADD_ROW is not None:
-    _add_row = _ADD_ROW
-_COMPILED_KERNEL = _compile(_gram_rows)
-COMPILED = _COMPILED_KERNEL is not None
-"""True where numba is importable and :func:`gram_rows` runs compiled."""
-_KERNEL: Any = _COMPILED_KERNEL if COMPILED else _gram_rows
-_RANGE_KERNEL: Any = _compile(_range_gram) if COMPILED else _range_gram
-_ROW_BLOCKS_KERNEL: Any = _compile(_row_blocks) if COMPILED else _row_blocks
+_add_row = _jit(_add_row)  # first: the kernels below call it by this global name
+_KERNEL: Any = _jit(_gram_rows)
+_RANGE_KERNEL: Any = _jit(_range_gram)
+_ROW_BLOCKS_KERNEL: Any = _jit(_row_blocks)
 _LOSS_KINDS = {"none": 0, "huber": 1, "cauchy": 2}
 
 
