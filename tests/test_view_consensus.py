@@ -143,3 +143,75 @@ def test_tracker_options_are_validated_naming_field_and_value():
         AnyAmberOptions(range_mode="x")
     with pytest.raises(ValueError, match=r"TrainConfig.gamma=2.0 is out of range"):
         TrainConfig(gamma=2.0)
+
+
+def test_view_gaps_compare_each_view_with_every_other_re_expressed():
+    from amber_loc.trackers.pgo import view_gaps
+    rng = np.random.default_rng(3)
+    world = np.column_stack([rng.normal(0, 3, (5, 3)), rng.uniform(-3, 3, 5)])
+    refs = np.arange(5)
+    poses = np.stack([to_reference(world, world[r]) for r in refs])
+    assert np.allclose(view_gaps(poses, refs), 0.0, atol=1e-12)  # one world: all agree
+    poses = poses + rng.normal(0, 0.3, poses.shape) * (np.arange(5) != refs[:, None])[..., None]
+    cov = np.tile(np.eye(4), (5, 1, 1))
+    want = np.array([[np.linalg.norm(np.delete(view_in_frame(poses[w], cov, v)[0]
+                                               - poses[v], v, 0)[:, :2], axis=1).mean()
+                      for w in range(5)] for v in range(5)])
+    assert np.allclose(view_gaps(poses, refs), want, atol=1e-12)
+
+
+def _turn_view(t, v, deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    p = t.poses[v].copy()
+    t.poses[v][:, 0], t.poses[v][:, 1] = c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]
+    t.poses[v][:, 3] = p[:, 3] + np.radians(deg)
+    t.poses[v][t.refs[v]] = 0.0
+
+
+@pytest.mark.parametrize("case", ["fits worse", "fits as well", "agrees"])
+def test_cost_consensus_restarts_a_worse_fitting_disagreeing_view(lab_seq, case):
+    """View 1 turned by 150 degrees about its reference: it is rebuilt from the best view
+    (lowest running cost) only when its running cost is clearly worse (> 2.5 x the best's + 1)
+    AND it disagrees with the best by more than 1 m (turned by 10 degrees only: it agrees)."""
+    t = _converged(lab_seq, revote_margin=None)
+    _turn_view(t, 1, 10.0 if case == "agrees" else 150.0)
+    t._cost_ema[:] = 1.0
+    t._cost_ema[0] = 0.5
+    t._cost_ema[1] = 2.0 if case == "fits as well" else 5.0
+    before = t.poses.copy()
+    t._share_by_cost()
+    err = _view_error(t, lab_seq, 12, 1)
+    if case == "fits worse":
+        assert err < 0.3, err
+        assert np.array_equal(t.poses[[0, 2, 3, 4]], before[[0, 2, 3, 4]])
+        assert t._cost_ema[1] == 0.5
+    else:
+        assert np.array_equal(t.poses, before)
+        assert err > (1.0 if case == "fits as well" else 0.05), err
+
+
+@pytest.mark.parametrize("err_deg", [-120.0, 60.0])
+def test_view_heading_check_corrects_a_heading_in_a_moving_reference_frame(err_deg):
+    """Robot 1 seen from robot 0, both driving and turning: its heading in robot 0's frame off
+    by ``err_deg`` is returned as the correction; the reference's own is never judged."""
+    from amber_loc.trackers.heading import ViewHeadingCheck
+    check = ViewHeadingCheck(ref=0)
+    vel = np.array([[0.6, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    rate = np.array([0.4, -0.3])
+    world = np.array([[0.0, 0.0, 0.0, 0.0], [2.0, 1.0, 0.0, 1.0]])
+    from types import SimpleNamespace
+    frame = SimpleNamespace(odometry=SimpleNamespace(velocity=vel, yaw_rate=rate,
+                                                     valid=np.ones(2, bool)))
+    fixes = []
+    for _ in range(15):
+        rel = to_reference(world, world[0])
+        rel[1, 3] += np.radians(err_deg)
+        turn = check.update(rel, frame, 0.1)  # type: ignore[arg-type]
+        assert np.isnan(turn[0])
+        if np.isfinite(turn[1]):
+            fixes.append(float(np.degrees(turn[1])))
+        c, s = np.cos(world[:, 3]), np.sin(world[:, 3])
+        world[:, 0] += 0.1 * c * vel[:, 0]
+        world[:, 1] += 0.1 * s * vel[:, 0]
+        world[:, 3] += 0.1 * rate
+    assert fixes and abs(fixes[0] + err_deg) < 1.0, fixes

@@ -34,7 +34,7 @@ from amber_env.measurements import MeasurementFrame
 
 from .motion_window import OdometryWindows, track_rotation
 
-__all__ = ["MotionHeadingCheck"]
+__all__ = ["MotionHeadingCheck", "ViewHeadingCheck"]
 
 
 def _wrap(a: np.ndarray | float) -> np.ndarray:
@@ -97,4 +97,40 @@ class MotionHeadingCheck(OdometryWindows):
                 out[i] = err
             self.confirmed[i] = True
         self.advance(frame, dt, ready)
+        return out
+
+
+class ViewHeadingCheck(MotionHeadingCheck):
+    """:class:`MotionHeadingCheck` for a robot-frame view (reference ``ref`` at the origin).
+
+    A robot-frame view moves with its reference, so its poses are first carried into a frame
+    that does not: the reference's own odometry dead-reckoned from the view's start (pose
+    :math:`(z_r, \\theta_r)`, complex position), every pose mapped by
+    :math:`p \\mapsto z_r + e^{i\\theta_r} p`, :math:`\\psi \\mapsto \\psi + \\theta_r`. That
+    frame drifts with the reference's odometry, which the short windows (``travel`` metres of
+    the judged robot) barely see. Heading corrections are differences, the same in both frames.
+    """
+
+    def __init__(self, ref: int, **kwargs: float) -> None:
+        super().__init__(**kwargs)
+        self.ref = ref
+        self.origin, self.theta = 0j, 0.0
+
+    def restart(self, poses: np.ndarray, robots: np.ndarray | None = None,
+                unconfirm: bool = True) -> None:
+        if robots is None:
+            self.origin, self.theta = 0j, 0.0
+        super().restart(poses, robots, unconfirm)
+
+    def update(self, poses: np.ndarray, frame: MeasurementFrame, dt: float) -> np.ndarray:
+        rot = np.exp(1j * self.theta)
+        xy = self.origin + rot * (poses[:, 0] + 1j * poses[:, 1])
+        fixed = np.column_stack([xy.real, xy.imag, poses[:, 2], poses[:, 3] + self.theta])
+        out = super().update(fixed, frame, dt)
+        out[self.ref] = np.nan  # the reference's heading is the view's gauge
+        odo = frame.odometry
+        if odo.valid[self.ref]:
+            v = odo.velocity[self.ref]
+            self.origin += dt * rot * (v[0] + 1j * v[1])
+            self.theta += dt * float(odo.yaw_rate[self.ref])
         return out
