@@ -187,7 +187,8 @@ def _make_anyamber(**kw: Any) -> Any:
                          f"'seed', AnyAmberOptions {sorted(own - {'pgo'})} and PGOOptions "
                          f"{sorted(pgo)}")
     opt = mod.AnyAmberOptions(**{k: v for k, v in kw.items() if k in own},
-                              pgo=PGOOptions(**{k: v for k, v in kw.items() if k in pgo}))
+                              pgo=PGOOptions(**{**mod.ANYAMBER_PGO,
+                                                **{k: v for k, v in kw.items() if k in pgo}}))
     return mod.AnyAmberTracker.from_checkpoint(path, opt, seed=seed)
 
 

@@ -215,3 +215,17 @@ def test_view_heading_check_corrects_a_heading_in_a_moving_reference_frame(err_d
         world[:, 1] += 0.1 * s * vel[:, 0]
         world[:, 3] += 0.1 * rate
     assert fixes and abs(fixes[0] + err_deg) < 1.0, fixes
+
+
+def test_cost_consensus_defaults_per_tracker_and_spec_overrides():
+    """On for PGO; off for the relative EKF and AnyAmber (``ANYAMBER_PGO``), where an
+    ``anyamber:cost_consensus=true`` spec still turns it on."""
+    from amber_loc.trackers.anyamber import AnyAmberOptions
+    from amber_loc.trackers.ekf import EKFOptions, relative_ekf
+    from amber_loc.wrappers import get_tracker
+    assert PGOOptions().cost_consensus
+    assert not relative_ekf(EKFOptions()).opt.cost_consensus
+    assert not AnyAmberOptions().pgo.cost_consensus
+    assert not get_tracker("anyamber").opt.cost_consensus
+    on = get_tracker("anyamber", cost_consensus=True, bias=0.1)
+    assert on.opt.cost_consensus and on.opt.bias == 0.1

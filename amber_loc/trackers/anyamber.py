@@ -55,6 +55,14 @@ __all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "e
            "fuse_prior", "keep_unobservable", "update_many"]
 
 
+ANYAMBER_PGO: dict[str, Any] = {"cost_consensus": False}
+"""PGO options whose AnyAmber default differs from the PGO tracker's: the cost consensus
+ranks views by their solve cost, which RPGO with EGAT's variances leaves nearly equal across
+views (it never acted at inference: lab-los / lab-nlos, test and six extra trajectories, 1.535
+/ 2.482 m with and without), while it changed the fine-tuning roll-outs and with them the
+fine-tuned models (lab-los test 0.324 -> 0.648 m; README)."""
+
+
 @dataclass(frozen=True)
 class AnyAmberOptions(Checked):
     """Which stages run and how (see the module docstring).
@@ -96,7 +104,8 @@ class AnyAmberOptions(Checked):
             forward and EGAT's replacement lets it escape); the default. Measured in the
             README (design alternative (d)). Without RPGO the estimate is EGAT's (no fusion).
         pgo: prediction, initialization, association, gating, divergence
-            (:class:`~amber_loc.trackers.pgo.PGOOptions`).
+            (:class:`~amber_loc.trackers.pgo.PGOOptions`; defaults :data:`ANYAMBER_PGO` on
+            top of its own).
     """
 
     gru: bool = True
@@ -114,7 +123,7 @@ class AnyAmberOptions(Checked):
     egat_observed_only: bool = True
     egat_gate: float | None = None
     rpgo_prior: str = choice("map-fused", "egat", "fused", "map-fused")
-    pgo: PGOOptions = field(default_factory=PGOOptions)
+    pgo: PGOOptions = field(default_factory=lambda: PGOOptions(**ANYAMBER_PGO))
 
     def _check(self) -> None:
         for name in ("gru", "cpgo", "egat", "rpgo", "egat_observed_only"):

@@ -242,14 +242,16 @@ def relative_ekf(opt: EKFOptions):
     Kalman update (x+ = x- + (P^-1 + H^T R^-1 H)^-1 H^T R^-1 (z - h(x-)), P+ = (P^-1 + H^T R^-1
     H)^-1) — with chi-square-like innovation gating (``sqrt(gate)`` predicted sigmas), no robust
     loss, and nearest-neighbour bearing association. Cross-covariances between robots are kept
-    within a frame's update but not across frames (per-robot marginal blocks are stored)."""
+    within a frame's update but not across frames (per-robot marginal blocks are stored).
+    Without the PGO tracker's cost consensus (measured: lab-los 2.265 -> 4.788 m with it, 400
+    test frames; its unrobust one-step costs do not rank the views)."""
     from .pgo import PGOOptions, PGOTracker
     return PGOTracker(PGOOptions(range_sigma=opt.range_sigma, bias=opt.bias, iterations=1,
                                  method="gauss_newton", robust=False,
                                  gate_sigma=float(np.sqrt(opt.gate)), gate_frames="all",
                                  q_vel=opt.q_odom_vel,
                                  q_yaw=opt.q_odom_yaw, q_walk=opt.q_walk,
-                                 q_walk_yaw=opt.q_walk_yaw))
+                                 q_walk_yaw=opt.q_walk_yaw, cost_consensus=False))
 
 
 def anchor_ranges_of(frame: MeasurementFrame, robot: int, bias: float = 0.0):
