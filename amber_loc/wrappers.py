@@ -187,8 +187,7 @@ def _make_anyamber(**kw: Any) -> Any:
                          f"'seed', AnyAmberOptions {sorted(own - {'pgo'})} and PGOOptions "
                          f"{sorted(pgo)}")
     opt = mod.AnyAmberOptions(**{k: v for k, v in kw.items() if k in own},
-                              pgo=PGOOptions(**{**mod.ANYAMBER_PGO,
-                                                **{k: v for k, v in kw.items() if k in pgo}}))
+                              pgo=PGOOptions(**{k: v for k, v in kw.items() if k in pgo}))
     return mod.AnyAmberTracker.from_checkpoint(path, opt, seed=seed)
 
 

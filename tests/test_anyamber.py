@@ -391,3 +391,18 @@ def test_update_many_with_views_of_different_ages(torch_one_thread, seq, model):
         if t == 6:  # the counts this frame's CPGO used
             full = batched[0].opt.iterations
             assert [tr._cpgo_iterations(f) for tr, f in zip(batched, frames)] == [3, full]
+
+
+@pytest.mark.parametrize("fuse", [True, False])
+def test_single_tag_robot_frame_views_fuse_the_rpgo_prior(torch_one_thread, seq, model, fuse):
+    """``fuse_single_tag``: RPGO's prior in robot-frame views of single-tag robots is EGAT fused
+    with the motion prior (as in map-frame views); views of robots with a planar tag spread
+    (``seq``: two tags on a ring) keep EGAT's own."""
+    single = record("open_field", steps=6, seed=5, num_robots=3, num_anchors=0,
+                    task="formation", tags_per_robot=1)
+    for data, expect in ((single, fuse), (seq, False)):
+        tr = AnyAmberTracker(model, AnyAmberOptions(fuse_single_tag=fuse))
+        tr.record = True
+        tr.update(data.frame(0))
+        assert tr.recorded and all(p.ref >= 0 for p in tr.recorded)
+        assert [tr._fuses(p) for p in tr.recorded] == [expect] * len(tr.recorded)

@@ -218,14 +218,11 @@ def test_view_heading_check_corrects_a_heading_in_a_moving_reference_frame(err_d
 
 
 def test_cost_consensus_defaults_per_tracker_and_spec_overrides():
-    """On for PGO; off for the relative EKF and AnyAmber (``ANYAMBER_PGO``), where an
-    ``anyamber:cost_consensus=true`` spec still turns it on."""
-    from amber_loc.trackers.anyamber import AnyAmberOptions
+    """On for PGO and AnyAmber; off for the relative EKF; a tracker spec overrides it."""
     from amber_loc.trackers.ekf import EKFOptions, relative_ekf
     from amber_loc.wrappers import get_tracker
     assert PGOOptions().cost_consensus
     assert not relative_ekf(EKFOptions()).opt.cost_consensus
-    assert not AnyAmberOptions().pgo.cost_consensus
-    assert not get_tracker("anyamber").opt.cost_consensus
-    on = get_tracker("anyamber", cost_consensus=True, bias=0.1)
-    assert on.opt.cost_consensus and on.opt.bias == 0.1
+    assert get_tracker("anyamber").opt.cost_consensus
+    off = get_tracker("anyamber", cost_consensus=False, bias=0.1)
+    assert not off.opt.cost_consensus and off.opt.bias == 0.1

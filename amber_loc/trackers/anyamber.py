@@ -23,8 +23,9 @@ batched call per stage:
    (:func:`~amber_loc.nn.egat_graph.graphs_from_problems`): corrections to the prior poses and
    their variances, taken only on coordinates the frame observes (:func:`keep_unobservable`).
 6. **RPGO**: LM from the EGAT poses with the EGAT poses as a prior weighted by the EGAT
-   variances (in map-frame views by default fused with the propagated prior of step 1,
-   ``rpgo_prior``, :func:`fuse_prior`), plus the observations; its poses and marginal
+   variances (in map-frame and single-tag robot-frame views by default fused with the
+   propagated prior of step 1, ``rpgo_prior``, ``fuse_single_tag``, :func:`fuse_prior`), plus
+   the observations; its poses and marginal
    covariances are the estimate.
 
 Stages can be switched off (:data:`ABLATIONS`, the paper's Table III). No NaN leaves
@@ -49,18 +50,10 @@ from ..model import AnyAmberModel
 from ..nn.egat import graphs_from_problems
 from ..problem import REF_MAP, Problem
 from .base import Estimate
-from .pgo import PGOOptions, PGOTracker, single_thread, solve_problems
+from .pgo import PGOOptions, PGOTracker, single_tag, single_thread, solve_problems
 
 __all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "egat_taken",
            "fuse_prior", "keep_unobservable", "update_many"]
-
-
-ANYAMBER_PGO: dict[str, Any] = {"cost_consensus": False}
-"""PGO options whose AnyAmber default differs from the PGO tracker's: the cost consensus
-ranks views by their solve cost, which RPGO with EGAT's variances leaves nearly equal across
-views (it never acted at inference: lab-los / lab-nlos, test and six extra trajectories, 1.535
-/ 2.482 m with and without), while it changed the fine-tuning roll-outs and with them the
-fine-tuned models (lab-los test 0.324 -> 0.648 m; README)."""
 
 
 @dataclass(frozen=True)
@@ -101,11 +94,18 @@ class AnyAmberOptions(Checked):
             of replacing it by its own loose one; ``"map-fused"``: fused in map-frame views
             (anchors fix the frame, and the motion prior is as good as odometry), EGAT's in
             robot-frame views (where the prior carries a view's wrong rotation or mirror image
-            forward and EGAT's replacement lets it escape); the default. Measured in the
-            README (design alternative (d)). Without RPGO the estimate is EGAT's (no fusion).
+            forward and EGAT's replacement lets it escape), single-tag ones excepted with
+            ``fuse_single_tag``; the default. Measured in the README (design alternatives (d)
+            and (f)). Without RPGO the estimate is EGAT's (no fusion).
+        fuse_single_tag: with ``"map-fused"``, robot-frame views of single-tag robots fuse
+            too (the default): there ranges fix neither a view's rotation about its reference
+            nor any heading, EGAT's replacement of the prior dropped what the motion prior had
+            carried of both, and the views' solve costs, nearly equal under EGAT's loose
+            variances, could not rank them for the PGO tracker's cost consensus (lab-los /
+            lab-nlos, six extra 300-frame trajectories each: 1.422 / 2.332 m without, 1.333 /
+            1.565 with; README design alternative (f)).
         pgo: prediction, initialization, association, gating, divergence
-            (:class:`~amber_loc.trackers.pgo.PGOOptions`; defaults :data:`ANYAMBER_PGO` on
-            top of its own).
+            (:class:`~amber_loc.trackers.pgo.PGOOptions`).
     """
 
     gru: bool = True
@@ -123,10 +123,11 @@ class AnyAmberOptions(Checked):
     egat_observed_only: bool = True
     egat_gate: float | None = None
     rpgo_prior: str = choice("map-fused", "egat", "fused", "map-fused")
-    pgo: PGOOptions = field(default_factory=lambda: PGOOptions(**ANYAMBER_PGO))
+    fuse_single_tag: bool = True
+    pgo: PGOOptions = field(default_factory=PGOOptions)
 
     def _check(self) -> None:
-        for name in ("gru", "cpgo", "egat", "rpgo", "egat_observed_only"):
+        for name in ("gru", "cpgo", "egat", "rpgo", "egat_observed_only", "fuse_single_tag"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"AnyAmberOptions.{name}={getattr(self, name)!r} must be a bool")
         if not (self.cpgo or self.egat or self.rpgo):
@@ -314,7 +315,9 @@ class AnyAmberTracker(PGOTracker):
         """RPGO's prior for ``prob`` fuses EGAT with the motion prior (``rpgo_prior``)."""
         a = self.aopt
         return a.rpgo and (a.rpgo_prior == "fused"
-                           or (a.rpgo_prior == "map-fused" and prob.ref == REF_MAP))
+                           or (a.rpgo_prior == "map-fused"
+                               and (prob.ref == REF_MAP
+                                    or (a.fuse_single_tag and single_tag(prob.tag_offsets)))))
 
     def _egat(self, problems: list[Problem], propagated: list[Problem]) -> list[Problem]:
         """Problems whose prior is EGAT's output, or where :meth:`_fuses`, EGAT fused with the

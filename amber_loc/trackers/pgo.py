@@ -230,6 +230,13 @@ def view_in_frame(poses: np.ndarray, cov: np.ndarray, ref: int
     return out, new
 
 
+def single_tag(tag_offsets: np.ndarray) -> bool:
+    """Body tag offsets (T, 3) without planar spread (one tag, or tags stacked vertically):
+    ranges leave a robot-frame view's rotation about its reference and every heading free."""
+    off = tag_offsets
+    return off.shape[0] < 2 or float(np.ptp(off[:, :2], axis=0).max()) < 1e-3
+
+
 def view_gaps(poses: np.ndarray, refs: np.ndarray) -> np.ndarray:
     """(V, V) mean planar distance (m), over the robots other than view ``v``'s reference,
     between view ``v`` and view ``w`` re-expressed in ``v``'s frame (:func:`view_in_frame`);
@@ -633,9 +640,8 @@ class PGOTracker:
 
     @staticmethod
     def _single_tag(frame: MeasurementFrame) -> bool:
-        """Ranges leave the rotation about the reference free (tags without planar spread)."""
-        off = frame.layout.tag_offsets
-        return off.shape[0] < 2 or float(np.ptp(off[:, :2], axis=0).max()) < 1e-3
+        """Ranges leave the rotation about the reference free (:func:`single_tag`)."""
+        return single_tag(frame.layout.tag_offsets)
 
     def _check_mirror(self, frame: MeasurementFrame, v: int) -> None:
         """Flip view ``v`` to its mirror image when the bearings clearly prefer it."""
