@@ -112,11 +112,7 @@ def test_a_view_turned_about_its_reference_restarts_from_the_best_view(lab_seq, 
     t = _converged(lab_seq, revote_margin=None)
     assert max(_view_error(t, lab_seq, 12, v) for v in range(5)) < 0.3
     t.opt = replace(t.opt, view_consensus=consensus)
-    c, s = np.cos(np.radians(150.0)), np.sin(np.radians(150.0))
-    p = t.poses[1].copy()
-    t.poses[1][:, 0], t.poses[1][:, 1] = c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]
-    t.poses[1][:, 3] = p[:, 3] + np.radians(150.0)
-    t.poses[1][1] = 0.0
+    _turn_view(t, 1, 150.0)
     for k in range(13, 18):
         t.update(lab_seq.frame(k))
     err = _view_error(t, lab_seq, 17, 1)

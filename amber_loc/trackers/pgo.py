@@ -36,10 +36,10 @@ solved in ONE batched Levenberg-Marquardt call):
    measured on lab-los / lab-nlos over three extra trajectories each (README); and a view
    whose solves fit clearly worse than the best view's while disagreeing with it (a view whose
    reference sees nothing, its rotation fixed only by motion) restarts from the best view
-   when a third view confirms it (``cost_consensus``, :meth:`PGOTracker._share_by_cost`;
-   lab-los / lab-nlos, test and six extra trajectories each: mean 1.759 / 2.341 -> 1.288 /
-   2.099 m); ``view_heading_check`` (off) runs the motion-heading fit in robot-frame views
-   too (:class:`~.heading.ViewHeadingCheck`; mixed there: 1.583 / 1.996 m alone);
+   (``cost_consensus``, :meth:`PGOTracker._share_by_cost`; lab-los / lab-nlos, six extra
+   300-frame trajectories each: mean 1.626 / 2.087 -> 1.184 / 1.916 m, README);
+   ``view_heading_check`` (off) runs the motion-heading fit in robot-frame views too
+   (:class:`~.heading.ViewHeadingCheck`; mixed there, README);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
    whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
 """
@@ -451,9 +451,7 @@ class PGOTracker:
             ref = int(self.refs[v])
             if assoc[best][ref].sum() < CONSENSUS_MIN_OWN:
                 continue
-            self.poses[v], self.cov[v] = view_in_frame(self.poses[best], self.cov[best], ref)
-            self._cost_ema[v] = self._cost_ema[best]
-            self._moved_view(int(v))
+            self._take_view(int(v), best)
 
     def _share_by_cost(self) -> None:
         """``cost_consensus``: a view whose solves fit clearly worse than the best view's
@@ -465,15 +463,21 @@ class PGOTracker:
         marginal covariances do not carry. (Requiring a third view to confirm the best one
         measured worse: lab-los / lab-nlos 1.364 / 2.110 m one way, 1.367 / 2.313 both ways,
         against 1.288 / 2.099 without; test and six extra trajectories each.)"""
-        gap = view_gaps(self.poses, self.refs)
         best = int(self._cost_ema.argmin())
-        bad = ((self._cost_ema > COST_RATIO * self._cost_ema[best] + COST_OFFSET)
-               & (gap[:, best] > COST_GAP))
+        bad = self._cost_ema > COST_RATIO * self._cost_ema[best] + COST_OFFSET
+        if not bad.any():  # the usual frame: no view-by-view comparison needed
+            return
+        bad &= view_gaps(self.poses, self.refs)[:, best] > COST_GAP
         for v in np.flatnonzero(bad):
-            self.poses[v], self.cov[v] = view_in_frame(self.poses[best], self.cov[best],
-                                                       int(self.refs[v]))
-            self._cost_ema[v] = self._cost_ema[best]
-            self._moved_view(int(v))
+            self._take_view(int(v), best)
+
+    def _take_view(self, v: int, best: int) -> None:
+        """View ``v`` restarts from view ``best`` re-expressed in its frame, with its running
+        cost (the view consensus rules)."""
+        self.poses[v], self.cov[v] = view_in_frame(self.poses[best], self.cov[best],
+                                                   int(self.refs[v]))
+        self._cost_ema[v] = self._cost_ema[best]
+        self._moved_view(v)
 
     def _check_headings(self, frame: MeasurementFrame, dt: float) -> None:
         """Map-frame views with ``heading_check`` (robot-frame views too with
