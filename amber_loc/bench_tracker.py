@@ -4,7 +4,8 @@ Table IV counterpart), every robot as reference, on one CPU process.
 Frames come from the ``open_field`` scenario without anchors (every robot a view: the
 decentralized case, the most expensive one) with ``robots`` robots, 2 tags each, cameras on,
 driven by the scripted controller. The PGO baseline runs on the same frames in the same process
-(``module = "pgo-total"``). Medians over frames after ``warmup`` frames.
+(``module = "pgo-total"``), and again with its joint-covariance prior (``PGOOptions(joint_prior=
+"all")``, ``module = "pgo-joint-total"``). Medians over frames after ``warmup`` frames.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from amber_env.scripted import scripted_actions
 
 from .model import PRETRAINED_PATH, AnyAmberModel
 from .trackers.anyamber import AnyAmberTracker
-from .trackers.pgo import PGOTracker
+from .trackers.pgo import PGOOptions, PGOTracker
 
 __all__ = ["run_tracker_bench", "bench_frames"]
 
@@ -67,6 +68,8 @@ def run_tracker_bench(robots: Seq[int] = (4, 8, 12, 16), frames: int = 40, warmu
         rows += [{"robots": int(n), "module": k, "ms": v} for k, v in res.items()]
         base = _time_tracker(PGOTracker(), fr, warmup)
         rows.append({"robots": int(n), "module": "pgo-total", "ms": base["total"]})
+        joint = _time_tracker(PGOTracker(PGOOptions(joint_prior="all")), fr, warmup)
+        rows.append({"robots": int(n), "module": "pgo-joint-total", "ms": joint["total"]})
     from .pgo import np_gram
     return {"results": rows, "checkpoint": path or "random init (no checkpoint)",
             "frames": frames, "warmup": warmup, "threads": torch.get_num_threads(),

@@ -69,6 +69,10 @@ METHODS: dict[str, tuple[MethodFactory, Callable[[Sequence], bool]]] = {
     "pgo": (lambda c: PGOTracker(PGOOptions(bias=c.bias)), lambda s: True),
     "pgo-truth": (lambda c: PGOTracker(PGOOptions(bias=c.bias, association="truth")),
                   lambda s: bool(s.arrays["bearing_valid"].any())),
+    # the joint-covariance prior in every view (PGOOptions.joint_prior); only scenes with
+    # several robots differ from "pgo"
+    "pgo-joint": (lambda c: PGOTracker(PGOOptions(bias=c.bias, joint_prior="all")),
+                  lambda s: int(s.arrays["gt_position"].shape[1]) > 1),
 }
 for _m in ("handcraft@0.9", "gnn-win1", "tgnn-compact-win3"):  # issue 5's matchers
     METHODS[f"pgo-{_m}"] = ((lambda m: lambda c: PGOTracker(PGOOptions(bias=c.bias,

@@ -45,18 +45,22 @@ def make(spec: str, scene: str, bias: float) -> Any:
 
 def main(scenes: str = "lab-los,lab-nlos", count: int = 3, frames: int = 250,
          variants: str = "pgo;pgo:view_consensus=false:revote_margin=null",
-         json_path: str | None = None) -> list[dict[str, Any]]:
+         json_path: str | None = None, with_test: bool = False) -> list[dict[str, Any]]:
+    """Every variant on ``count`` extra trajectories of each scene (with ``with_test``, the
+    scene's test trajectory, its first ``frames`` frames, comes first in ``rmse_m``)."""
     from amber_loc.evaluate import frame_errors, run_tracker
     from amber_loc.suite import calibrate, scene_case
     torch.set_num_threads(1)
     rows = []
     for scene in [s.strip() for s in scenes.split(",") if s.strip()]:
-        seqs = trajectories(scene, count, frames)
-        bias = calibrate(scene_case(scene, 1).finetune).bias
+        case = scene_case(scene, frames if with_test else 1)
+        seqs = ([case.test] if with_test else []) + trajectories(scene, count, frames)
+        bias = calibrate(case.finetune).bias
         for spec in [v.strip() for v in variants.split(";") if v.strip()]:
             rmse = [frame_errors(run_tracker(make(spec, scene, bias), s), s).rmse for s in seqs]
             rows.append({"scene": scene, "variant": spec, "rmse_m": rmse,
-                         "mean_rmse_m": float(np.mean(rmse)), "frames": frames})
+                         "mean_rmse_m": float(np.mean(rmse)), "frames": frames,
+                         "with_test": with_test})
             print(f"{scene:10s} {spec:60s} mean {np.mean(rmse):.3f} m  "
                   + " ".join(f"{r:.3f}" for r in rmse), flush=True)
     if json_path:
@@ -72,5 +76,7 @@ if __name__ == "__main__":
     ap.add_argument("--frames", type=int, default=250)
     ap.add_argument("--variants", default="pgo;pgo:view_consensus=false:revote_margin=null")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--with-test", action="store_true",
+                    help="run the scene's test trajectory too (first in each row)")
     a = ap.parse_args()
-    main(a.scenes, a.trajectories, a.frames, a.variants, a.json)
+    main(a.scenes, a.trajectories, a.frames, a.variants, a.json, a.with_test)

@@ -406,3 +406,24 @@ def test_single_tag_robot_frame_views_fuse_the_rpgo_prior(torch_one_thread, seq,
         tr.update(data.frame(0))
         assert tr.recorded and all(p.ref >= 0 for p in tr.recorded)
         assert [tr._fuses(p) for p in tr.recorded] == [expect] * len(tr.recorded)
+
+
+def test_joint_prior_in_cpgo_keeps_rpgo_per_robot_and_refuses_batching(torch_one_thread, seq,
+                                                                         model):
+    """``pgo.joint_prior``: CPGO takes the view's joint covariance, RPGO EGAT's per-robot
+    priors; both write the joint covariance back (state and joint blocks agree), and the
+    batched update refuses it."""
+    from amber_loc.trackers.anyamber import update_many
+    from amber_loc.trackers.pgo import PGOOptions
+    opt = AnyAmberOptions(pgo=PGOOptions(joint_prior="ring"))
+    tr = AnyAmberTracker(model, opt)
+    tr.reset()
+    for t in range(15):
+        est = tr.update(seq.frame(t))
+        assert _finite(est)
+        for v in range(tr.refs.size):
+            b = tr._joint.blocks(v)
+            n = b.shape[0]
+            assert np.array_equal(b[np.arange(n), :, np.arange(n), :], tr.cov[v])
+    with pytest.raises(ValueError, match="joint_prior"):
+        update_many([tr, AnyAmberTracker(model, opt)], [seq.frame(0), seq.frame(0)])

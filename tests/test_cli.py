@@ -32,7 +32,8 @@ def test_bench_tracker_json(tmp_path):
                      str(out)]) == 0
     res = json.loads(out.read_text())
     modules = {r["module"] for r in res["results"] if r["robots"] == 3}
-    assert {"gru", "problem", "cpgo", "egat", "rpgo", "total", "pgo-total"} <= modules
+    assert {"gru", "problem", "cpgo", "egat", "rpgo", "total", "pgo-total",
+            "pgo-joint-total"} <= modules
     ms = {r["module"]: r["ms"] for r in res["results"]}
     assert all(v > 0 for v in ms.values()) and ms["total"] >= ms["egat"]
     assert isinstance(res["pgo_compiled_kernels"], bool)
@@ -76,6 +77,9 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     assert [r["variant"] for r in rows] == ["pgo", "pgo:revote_margin=null"]
     assert all(len(r["rmse_m"]) == 2 and np.isfinite(r["mean_rmse_m"]) for r in rows)
     assert json.loads(out.read_text())["results"][0]["scene"] == "square"
+    rows = _load("extra_trajectories").main(scenes="square", count=1, frames=6, variants="pgo",
+                                            with_test=True)
+    assert len(rows[0]["rmse_m"]) == 2 and rows[0]["with_test"]
     for n in names:
         assert hasattr(_load(n), "main"), n
 

@@ -44,6 +44,7 @@ from .factors import (
     RelativePositionFactor,
 )
 from .geometry import TWO_PI
+from .joint_prior import JointPrior, add_numpy, host_arrays
 from .losses import RobustLoss
 from .solver import LMOptions, PGOResult
 
@@ -550,24 +551,33 @@ def _damped_step(h: np.ndarray, g: np.ndarray, diag: np.ndarray, dmp: np.ndarray
     return None, lam
 
 
-def _marginals(h: np.ndarray, fixed: np.ndarray, potrf: Any, potrs: Any) -> np.ndarray:
+def _marginals(h: np.ndarray, fixed: np.ndarray, potrf: Any, potrs: Any, joint: bool = False
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+    """As :func:`~amber_loc.pgo.solver._marginals`: blocks (B, M, 4, 4) and, with ``joint``,
+    the whole inverse (B, 4M, 4M) with fixed rows and columns zeroed."""
     b, n = h.shape[0], h.shape[1]
     m = n // 4
     out = np.empty((b, m, 4, 4), dtype=h.dtype)
+    full = np.zeros((b, n, n), dtype=h.dtype) if joint else None
     eye = np.eye(n, dtype=h.dtype)
     for k in range(b):
         c, info = potrf(h[k], lower=1, clean=0)
         if info != 0:  # singular: NaN blocks (fixed poses included)
             out[k] = np.nan
+            if full is not None:
+                full[k] = np.nan
             continue
         inv = potrs(c, eye, lower=1)[0]
         out[k] = inv.reshape(m, 4, m, 4).diagonal(axis1=0, axis2=2).transpose(2, 0, 1)
         out[k][fixed[k]] = 0.0
-    return out
+        if full is not None:
+            free = np.repeat(~fixed[k], 4)
+            full[k] = inv * free[:, None] * free[None, :]
+    return out, full
 
 
 def solve_numpy(x0: Tensor, factors: Sequence[Factor], fixed: Tensor,
-                options: LMOptions) -> PGOResult:
+                options: LMOptions, joint_prior: JointPrior | None = None) -> PGOResult:
     """:func:`~amber_loc.pgo.solver.solve_pgo` (non-differentiable) in NumPy; inputs already
     checked (``fixed`` a (B, M) bool tensor). Results are tensors in ``x0``'s dtype.
 
@@ -578,14 +588,28 @@ def solve_numpy(x0: Tensor, factors: Sequence[Factor], fixed: Tensor,
     for _, put in funcs:
         put(1)
     try:
-        return _solve(x0, factors, fixed, options)
+        return _solve(x0, factors, fixed, options, joint_prior)
     finally:
         for (_, put), n in zip(funcs, old, strict=True):
             put(n)
 
 
+def _with_joint_prior(system: _NpSystem, prior: JointPrior | None, fixed: Tensor, dt: Any):
+    """``system.linearize``, plus the joint prior's terms when there is one."""
+    if prior is None:
+        return system.linearize
+    mean, info = host_arrays(prior, fixed, dt)
+
+    def linearize(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        h, g, cost = system.linearize(x)
+        cost = np.array(cost, dtype=dt)
+        add_numpy(x, mean, info, h, g, cost)
+        return h, g, cost
+    return linearize
+
+
 def _solve(x0: Tensor, factors: Sequence[Factor], fixed: Tensor,
-           options: LMOptions) -> PGOResult:
+           options: LMOptions, joint_prior: JointPrior | None = None) -> PGOResult:
     tdt = x0.dtype
     dt = _NP_DTYPES[tdt]
     b, m = int(x0.shape[0]), int(x0.shape[1])
@@ -596,8 +620,9 @@ def _solve(x0: Tensor, factors: Sequence[Factor], fixed: Tensor,
     fixed_np = fixed.detach().cpu().numpy().astype(bool)
     potrf, potrs = get_lapack_funcs(("potrf", "potrs"), dtype=dt)
     system = _NpSystem(b, m, fixed_np, list(factors), dt)
+    linearize = _with_joint_prior(system, joint_prior, fixed, dt)
     x = _host(x0, dt)
-    h, g, lc = system.linearize(x)
+    h, g, lc = linearize(x)
     history = [lc]
     cost = [float(v) for v in lc]
     converged = [not bool((~fixed_np[k]).any()) for k in range(b)]
@@ -625,7 +650,7 @@ def _solve(x0: Tensor, factors: Sequence[Factor], fixed: Tensor,
                 if d_k is not None:
                     delta[k], ok[k] = d_k, True
         x_new = x - delta.reshape(b, m, 4)
-        h_new, g_new, c_new = system.linearize(x_new)
+        h_new, g_new, c_new = linearize(x_new)
         accept = [False] * b
         for k in range(b):
             if not active[k]:
@@ -671,11 +696,17 @@ def _solve(x0: Tensor, factors: Sequence[Factor], fixed: Tensor,
     yaw = np.remainder(x[..., 3] + math.pi, TWO_PI) - math.pi
     x_out = np.array(x, dtype=dt)
     x_out[..., 3] = np.where(fixed_np, x[..., 3], yaw)
+    joint = None
     if options.covariance and m > 0:
-        cov = torch.from_numpy(_marginals(h, fixed_np, potrf, potrs)).to(tdt)
+        blocks, full = _marginals(h, fixed_np, potrf, potrs, options.joint_covariance)
+        cov = torch.from_numpy(blocks).to(tdt)
+        joint = None if full is None else torch.from_numpy(full).to(tdt)
     else:
         cov = torch.zeros(b, m, 4, 4, dtype=tdt)
+        if options.joint_covariance:
+            joint = torch.zeros(b, 4 * m, 4 * m, dtype=tdt)
     return PGOResult(torch.from_numpy(x_out), torch.from_numpy(np.asarray(lc, dtype=dt)).to(tdt),
                      torch.tensor(iterations, dtype=torch.int64),
                      torch.tensor(converged, dtype=torch.bool),
-                     cov, torch.from_numpy(np.stack(history).astype(dt, copy=False)).to(tdt))
+                     cov, torch.from_numpy(np.stack(history).astype(dt, copy=False)).to(tdt),
+                     joint)

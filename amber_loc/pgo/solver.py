@@ -72,6 +72,7 @@ from torch import Tensor
 from ._checks import check_finite, check_float, check_shape, check_tensor
 from .factors import Factor
 from .geometry import wrap_angle
+from .joint_prior import JointPrior
 
 __all__ = ["LMOptions", "PGOResult", "solve_pgo", "total_cost"]
 
@@ -84,7 +85,7 @@ class LMOptions:
 
     ``method``: ``"lm"`` (Levenberg-Marquardt) or ``"gauss_newton"`` (lambda = 0, every finite
     step accepted). ``covariance``: compute the marginal covariances (one extra Cholesky and
-    inverse).
+    inverse); ``joint_covariance``: return the whole inverse too (``PGOResult.joint_covariance``).
     """
 
     max_iterations: int = 10
@@ -97,6 +98,7 @@ class LMOptions:
     min_diagonal: float = 1e-6
     method: Method = "lm"
     covariance: bool = True
+    joint_covariance: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.max_iterations, int) or isinstance(self.max_iterations, bool) \
@@ -115,8 +117,11 @@ class LMOptions:
                              f"{self.min_lambda}, {self.init_lambda}, {self.max_lambda}")
         if self.method not in ("lm", "gauss_newton"):
             raise ValueError(f"method is {self.method!r}; expected 'lm' or 'gauss_newton'")
-        if not isinstance(self.covariance, bool):
-            raise ValueError(f"covariance must be a bool; got {self.covariance!r}")
+        for name in ("covariance", "joint_covariance"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool; got {getattr(self, name)!r}")
+        if self.joint_covariance and not self.covariance:
+            raise ValueError("joint_covariance=True needs covariance=True")
 
 
 @dataclass(frozen=True)
@@ -127,7 +132,9 @@ class PGOResult:
     ``iterations`` (B,) int64 iterations each problem ran; ``converged`` (B,) bool;
     ``covariance`` (B, M, 4, 4) marginal covariances (zeros for fixed poses, NaN where H is
     singular, zeros everywhere when not requested); ``cost_history`` (T + 1, B), cost before the
-    first and after every iteration run (T <= max_iterations).
+    first and after every iteration run (T <= max_iterations); ``joint_covariance`` (B, 4M, 4M),
+    the whole :math:`H^{-1}` (pose major, zero rows and columns for fixed poses, NaN where H is
+    singular) with ``LMOptions(joint_covariance=True)``, else None.
     """
 
     x: Tensor
@@ -136,6 +143,7 @@ class PGOResult:
     converged: Tensor
     covariance: Tensor
     cost_history: Tensor
+    joint_covariance: Tensor | None = None
 
     def __repr__(self) -> str:
         b = int(self.x.shape[0])
@@ -579,8 +587,9 @@ def _select(mask: Tensor, new: _Linearization, old: _Linearization) -> _Lineariz
                           torch.where(mask, new.cost, old.cost))
 
 
-def _marginals(h: Tensor, fixed: Tensor) -> Tensor:
-    """Diagonal 4x4 blocks of :math:`H^{-1}` (B, M, 4, 4); zeros for fixed, NaN if singular."""
+def _marginals(h: Tensor, fixed: Tensor, joint: bool = False) -> tuple[Tensor, Tensor | None]:
+    """Diagonal 4x4 blocks of :math:`H^{-1}` (B, M, 4, 4); zeros for fixed, NaN if singular;
+    with ``joint`` also the whole inverse (B, 4M, 4M), fixed rows and columns zeroed."""
     b, n = h.shape[0], h.shape[1]
     m = n // 4
     chol, info = torch.linalg.cholesky_ex(h)
@@ -591,7 +600,12 @@ def _marginals(h: Tensor, fixed: Tensor) -> Tensor:
     inv = torch.cholesky_inverse(chol)
     blocks = inv.reshape(b, m, 4, m, 4).diagonal(dim1=1, dim2=3).permute(0, 3, 1, 2)
     blocks = torch.where(fixed[:, :, None, None], 0.0, blocks)
-    return torch.where(ok[:, None, None, None], blocks, float("nan"))
+    blocks = torch.where(ok[:, None, None, None], blocks, float("nan"))
+    if not joint:
+        return blocks, None
+    free = (~fixed).to(h.dtype).repeat_interleave(4, dim=1)
+    full = inv * free[:, :, None] * free[:, None, :]
+    return blocks, torch.where(ok[:, None, None], full, float("nan"))
 
 
 def _wrap_free(x: Tensor, fixed: Tensor) -> Tensor:
@@ -625,35 +639,65 @@ def numpy_max_batch(dtype: torch.dtype = torch.float64) -> int:
 
 
 def solve_pgo(x0: Tensor, factors: Sequence[Factor], fixed: Tensor | None = None,
-              options: LMOptions | None = None, differentiable: bool = False) -> PGOResult:
+              options: LMOptions | None = None, differentiable: bool = False,
+              joint_prior: JointPrior | None = None) -> PGOResult:
     """Minimize the factors' cost over the free poses of every problem (see module doc).
 
     Shapes: ``x0`` (B, M, 4) initial poses (finite); ``fixed`` (B, M) bool, True = held constant
-    (None: all free); every factor has batch size B and the dtype of ``x0``.
+    (None: all free); every factor has batch size B and the dtype of ``x0``; ``joint_prior``
+    (:class:`~amber_loc.pgo.joint_prior.JointPrior`) adds a dense Gaussian prior on poses
+    ``0 .. K-1``.
     """
     options = options if options is not None else LMOptions()
     fixed = _check_inputs(x0, fixed, list(factors), options)
+    _check_joint_prior(joint_prior, x0)
     if not differentiable and x0.dtype in NUMPY_DTYPES and \
             int(x0.shape[0]) <= numpy_max_batch(x0.dtype):
         from . import np_backend  # (imports this module)
 
         if np_backend.supports(x0, factors):  # small CPU solves: NumPy has less per-op overhead
-            return np_backend.solve_numpy(x0, list(factors), fixed, options)
+            return np_backend.solve_numpy(x0, list(factors), fixed, options, joint_prior)
     grad_mode = torch.enable_grad() if differentiable else torch.no_grad()
     with grad_mode:
-        return _solve(x0, list(factors), fixed, options, differentiable)
+        return _solve(x0, list(factors), fixed, options, differentiable, joint_prior)
+
+
+def _check_joint_prior(prior: JointPrior | None, x0: Tensor) -> None:
+    if prior is None:
+        return
+    if not isinstance(prior, JointPrior):
+        raise ValueError(f"joint_prior must be a JointPrior or None; got {type(prior).__name__}")
+    if prior.batch_size != int(x0.shape[0]) or prior.mean.dtype != x0.dtype:
+        raise ValueError(f"joint_prior has batch {prior.batch_size} and dtype {prior.mean.dtype};"
+                         f" x0 has {int(x0.shape[0])} and {x0.dtype}")
+    if prior.num_poses > int(x0.shape[1]):
+        raise ValueError(f"joint_prior covers {prior.num_poses} poses; x0 has only "
+                         f"{int(x0.shape[1])}")
+
+
+def _with_joint_prior(system: _System, prior: JointPrior | None, fixed: Tensor):
+    """``system.linearize``, plus the joint prior's terms when there is one."""
+    if prior is None:
+        return system.linearize
+    info = prior.masked(fixed)
+
+    def linearize(x: Tensor) -> _Linearization:
+        lin = system.linearize(x)
+        return _Linearization(*prior.add_to(x, info, lin.h, lin.g, lin.cost))
+    return linearize
 
 
 def _solve(x0: Tensor, factors: list[Factor], fixed: Tensor, options: LMOptions,
-           differentiable: bool) -> PGOResult:
+           differentiable: bool, joint_prior: JointPrior | None = None) -> PGOResult:
     b, m = int(x0.shape[0]), int(x0.shape[1])
     dev = x0.device
     eps = float(torch.finfo(x0.dtype).eps)
     tol, step_tol = max(options.tol, 4 * eps), max(options.step_tol, 4 * eps)
     lm = options.method == "lm"
     system = _System(x0, fixed, factors, reuse_buffer=not differentiable)
+    linearize = _with_joint_prior(system, joint_prior, fixed)
     x = x0
-    lin = system.linearize(x)
+    lin = linearize(x)
     history = [lin.cost]
     cost = _np(lin.cost).copy()
     converged = ~(~fixed).any(dim=1).cpu().numpy()
@@ -669,7 +713,7 @@ def _solve(x0: Tensor, factors: list[Factor], fixed: Tensor, options: LMOptions,
         lam_used = lam.copy() if lm else np.zeros(b)
         delta, dmp, ok = _damped_step(lin, lam_used, options)
         x_new = x - delta.reshape(b, m, 4)
-        new = system.linearize(x_new)
+        new = linearize(x_new)
         n = 4 * m  # one host copy of everything the bookkeeping reads
         host = _np(torch.cat([t.detach().reshape(b, -1) for t in (
             new.cost, delta, x, dmp, lin.g, new.g)], dim=1))
@@ -708,12 +752,15 @@ def _solve(x0: Tensor, factors: list[Factor], fixed: Tensor, options: LMOptions,
             active &= lam < options.max_lambda
         history.append(lin.cost)
     x_out = _wrap_free(x, fixed)
+    joint = None
     if options.covariance and m > 0:
-        cov = _marginals(lin.h, fixed)
+        cov, joint = _marginals(lin.h, fixed, options.joint_covariance)
     else:
         cov = x0.new_zeros(b, m, 4, 4)
+        if options.joint_covariance:
+            joint = x0.new_zeros(b, 4 * m, 4 * m)
     return PGOResult(x_out, lin.cost, torch.from_numpy(iterations).to(dev),
-                     torch.from_numpy(converged).to(dev), cov, torch.stack(history))
+                     torch.from_numpy(converged).to(dev), cov, torch.stack(history), joint)
 
 
 def _update_lambda(lam: np.ndarray, nu: np.ndarray, accept: np.ndarray, active: np.ndarray,

@@ -414,8 +414,8 @@ class AnyAmberTracker(PGOTracker):
             if a.egat:
                 problems = self._egat(problems, propagated)
                 t0 = self._timed("egat", t0)
-            if a.rpgo:
-                res = self._solve(problems, a.rpgo_iterations, bias)
+            if a.rpgo:  # EGAT's per-robot poses and covariances are RPGO's prior
+                res = self._solve(problems, a.rpgo_iterations, bias, joint_prior=False)
                 t0 = self._timed("rpgo", t0)
             elif a.egat:
                 res = self._write(problems)
@@ -465,6 +465,10 @@ def update_many(trackers: list[AnyAmberTracker],
         if t.model is not first.model or t.aopt != first.aopt:
             raise ValueError("update_many needs trackers sharing one model and one options "
                              "object; build them from the same AnyAmberModel and options")
+    if first.opt.joint_prior != "none":
+        raise ValueError(f"update_many does not batch joint covariances (AnyAmberOptions.pgo."
+                         f"joint_prior={first.opt.joint_prior!r}); use 'none' or call "
+                         "update() per tracker")
     a = first.aopt
     with single_thread():
         refs, problems, bias = [], [], None

@@ -20,9 +20,9 @@ from amber_env.measurements import MeasurementFrame
 from ..problem import REF_MAP, to_reference
 from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
 
-__all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "pair_ranges",
-           "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts", "rotation_scores",
-           "pick_turn", "rotate_view", "ref_azimuth_errors", "TURNS"]
+__all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "propagate_joint",
+           "pair_ranges", "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts",
+           "rotation_scores", "pick_turn", "rotate_view", "ref_azimuth_errors", "TURNS"]
 
 
 def locate_robots(frame: MeasurementFrame, robots, rng: np.random.Generator,
@@ -376,3 +376,53 @@ def propagate(poses: np.ndarray, cov: np.ndarray, frame: MeasurementFrame, dt: f
         out[ref] = 0.0
     out[:, 3] = (out[:, 3] + np.pi) % (2 * np.pi) - np.pi
     return out, cov
+
+
+def propagate_joint(jcov: np.ndarray, poses: np.ndarray, frame: MeasurementFrame, dt: float,
+                    ref: int, q_vel: float, q_yaw: float, q_walk: float,
+                    q_walk_yaw: float) -> np.ndarray:
+    r"""The joint covariance (4N, 4N) of one view predicted over ``dt`` as :func:`propagate`
+    predicts its poses (N, 4, before the step) and 4x4 blocks: per robot the odometry
+    Jacobian (and, in a robot frame, the rotation into the reference's new frame) on both sides,
+    plus each robot's process noise on its own block. In a robot frame the reference's own
+    odometry noise moves every other robot at once (a shift of the frame and a rotation about
+    its origin), so it enters as one correlated term :math:`G\,Q_{ref}\,G^T` with, for robot
+    j at :math:`(x_j, y_j)` in the new frame, :math:`\partial(x_j, y_j, z_j, \psi_j) /
+    \partial(t_x, t_y, t_z, \theta) = [[-1, 0, 0, y_j], [0, -1, 0, -x_j], [0, 0, -1, 0],
+    [0, 0, 0, -1]]` (zero for the reference itself, which stays at the origin)."""
+    n = poses.shape[0]
+    o = frame.odometry
+    v = np.where(o.valid[:, None], o.velocity, 0.0)
+    c, s = np.cos(poses[:, 3]), np.sin(poses[:, 3])
+    f = np.tile(np.eye(4), (n, 1, 1))
+    f[:, 0, 3] = dt * (-s * v[:, 0] - c * v[:, 1])
+    f[:, 1, 3] = dt * (c * v[:, 0] - s * v[:, 1])
+    qv = np.where(o.valid, q_vel, q_walk) ** 2 * dt
+    qw = np.where(o.valid, q_yaw, q_walk_yaw) ** 2 * dt
+    q = np.zeros((n, 4, 4))
+    q[:, [0, 1, 2], [0, 1, 2]] = qv[:, None]
+    q[:, 3, 3] = qw
+    g = None
+    if ref != REF_MAP:
+        yaw = poses[ref, 3] + dt * (o.yaw_rate[ref] if o.valid[ref] else 0.0)
+        cr, sr = np.cos(yaw), np.sin(yaw)
+        rot = np.eye(4)
+        rot[:2, :2] = [[cr, sr], [-sr, cr]]
+        f = rot @ f
+        q = rot @ q @ rot.T
+        new, _ = propagate(poses, np.zeros((n, 4, 4)), frame, dt, ref, 0.0, 0.0, 0.0, 0.0)
+        g = np.zeros((n, 4, 4))
+        g[:, [0, 1, 2, 3], [0, 1, 2, 3]] = -1.0
+        g[:, 0, 3], g[:, 1, 3] = new[:, 1], -new[:, 0]
+        g[ref] = 0.0
+    idx = np.arange(n)
+    fb4 = np.zeros((n, 4, n, 4))
+    fb4[idx, :, idx, :] = f
+    fb = fb4.reshape(4 * n, 4 * n)
+    out = fb @ jcov @ fb.T  # (block-diagonal: one BLAS product beats a 3-operand einsum)
+    out.reshape(n, 4, n, 4)[idx, :, idx, :] += q
+    if g is not None:
+        gq = np.diag([qv[ref]] * 3 + [qw[ref]])
+        gf = g.reshape(4 * n, 4)
+        out += gf @ gq @ gf.T
+    return 0.5 * (out + out.T)

@@ -42,6 +42,14 @@ solved in ONE batched Levenberg-Marquardt call):
    (:class:`~.heading.ViewHeadingCheck`; mixed there, README);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
    whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
+
+``joint_prior`` (``"none"`` by default; ``"ring"``, ``"weak"``, ``"all"``: which views) keeps
+each view's whole covariance instead (:mod:`.joint_state`): the prior of step 3 becomes one
+dense :class:`~amber_loc.pgo.JointPrior` predicted by :func:`~.init.propagate_joint`, and step
+4 keeps the solve's whole :math:`H^{-1}`. Measured (README, test + 12 extra trajectories):
+sim-spiral PGO 1.321 -> 1.061 m, lab-los 0.921 -> 1.042, lab-nlos 1.865 -> 1.846, plane 0.234
+-> 0.351 (worse on every trajectory: its per-pair range biases, which the tracker models as
+white noise, are trusted more by a prior that keeps more of the past), hence off by default.
 """
 
 from __future__ import annotations
@@ -61,6 +69,7 @@ from amber_env.measurements import GroundTruth, MeasurementFrame
 from ..pgo import (
     BearingFactor,
     Factor,
+    JointPrior,
     LMOptions,
     PosePrior,
     RangeFactor,
@@ -86,6 +95,7 @@ from .init import (
     rotation_scores,
     yaw_vote,
 )
+from .joint_state import ViewJointCovariance
 from .plane_mirror import AnchorMirrorCheck
 
 __all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread",
@@ -137,6 +147,7 @@ class PGOOptions(Checked):
     view_heading_check: bool = False
     revote_margin: int | None = 2
     warmup_frames: int = num(5, 0, integer=True)
+    joint_prior: str = choice("none", "none", "ring", "weak", "all")
 
     def _check(self) -> None:
         for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
@@ -252,10 +263,11 @@ def view_gaps(poses: np.ndarray, refs: np.ndarray) -> np.ndarray:
 
 
 def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64,
-                  bias: float | None = None):
+                  bias: float | None = None, pose_prior: bool = True):
     """Initial poses (P, B+1, 4), factors and the fixed mask for a problem batch. Pose ``B`` of
     every problem is its reference (identity, fixed). ``bias`` (default ``opt.bias``) is
-    subtracted from every range."""
+    subtracted from every range. ``pose_prior=False`` leaves out the per-pose prior (the
+    caller passes a :class:`~amber_loc.pgo.JointPrior` instead)."""
     bias = opt.bias if bias is None else bias
     t = lambda a: torch.as_tensor(a, dtype=dtype)  # noqa: E731 - local shorthand
     p, b = batch.base_mask.shape
@@ -264,11 +276,13 @@ def batch_factors(batch: ProblemBatch, opt: PGOOptions, dtype=torch.float64,
     x0[:, :b] = t(batch.prior)
     fixed = torch.ones((p, b + 1), dtype=torch.bool)
     fixed[:, :b] = torch.as_tensor(~batch.base_mask)
-    cov = batch.prior_cov + np.eye(4) * 1e-9
-    sqrt_info = np.linalg.cholesky(np.linalg.inv(cov)).swapaxes(-1, -2)
-    idx = torch.as_tensor(np.broadcast_to(np.arange(b), (p, b)).copy())
-    factors: list[Factor] = [PosePrior(idx, t(batch.prior), sqrt_info=t(sqrt_info),
-                                       mask=torch.as_tensor(batch.base_mask))]
+    factors: list[Factor] = []
+    if pose_prior:
+        cov = batch.prior_cov + np.eye(4) * 1e-9
+        sqrt_info = np.linalg.cholesky(np.linalg.inv(cov)).swapaxes(-1, -2)
+        idx = torch.as_tensor(np.broadcast_to(np.arange(b), (p, b)).copy())
+        factors.append(PosePrior(idx, t(batch.prior), sqrt_info=t(sqrt_info),
+                                 mask=torch.as_tensor(batch.base_mask)))
     huber = RobustLoss("huber", opt.huber_scale) if opt.robust else None
     factors.append(RangeFactor(torch.as_tensor(batch.range_i), torch.as_tensor(batch.range_j),
                                t(batch.range_value - bias), t(batch.range_sigma),
@@ -311,6 +325,7 @@ class PGOTracker:
         self._turn_score = np.zeros((0, TURNS.size))  # per view: warm-up rotation votes
         self._headings: dict[int, MotionHeadingCheck] = {}  # per map-frame view
         self._plane_mirrors: dict[int, AnchorMirrorCheck] = {}  # per map view, coplanar anchors
+        self._joint: ViewJointCovariance | None = None  # joint_prior: per-view covariances
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -403,6 +418,7 @@ class PGOTracker:
             self._cost_ema = np.zeros(refs.size)
             self._age = np.zeros(refs.size, np.int64)
             self._turn_score = np.zeros((refs.size, TURNS.size))
+            self._joint = None
         dt = 0.0 if self.t_prev is None else frame.time - self.t_prev
         self.t_prev = frame.time
         if dt > self.opt.reinit_gap or dt < 0:
@@ -413,7 +429,31 @@ class PGOTracker:
         self._recover_lost(frame)
         self._share_views(frame)
         self._end_warmup(frame)
+        self._sync_joint(frame)
         return refs
+
+    def _joint_views(self, frame: MeasurementFrame) -> np.ndarray:
+        """(V,) bool: views whose solves take a joint prior (``joint_prior``): none, every view
+        (``"all"``), the robot-frame views whose robots carry a collinear tag pair
+        (``"ring"``: ``mirror_ambiguous``, the tags fix headings and the view's rotation
+        only weakly), or those and the single-tag ones (``"weak"``: :func:`single_tag`)."""
+        mode = self.opt.joint_prior
+        if mode in ("none", "all"):
+            return np.full(self.refs.size, mode == "all")
+        off = frame.layout.tag_offsets
+        weak = mirror_ambiguous(off) or (mode == "weak" and single_tag(off))
+        return (self.refs != REF_MAP) & weak
+
+    def _sync_joint(self, frame: MeasurementFrame) -> None:
+        """Reconcile the joint covariances with the marginals the steps above edited
+        (:meth:`~.joint_state.ViewJointCovariance.sync`)."""
+        views = self._joint_views(frame)
+        if not views.any():
+            return
+        if self._joint is None:
+            self._joint = ViewJointCovariance(self.refs.size, self.poses.shape[1])
+        for v in np.flatnonzero(views):
+            self._joint.sync(int(v), self.cov[v])
 
     def _share_views(self, frame: MeasurementFrame) -> None:
         """Robot-frame views with ``view_consensus``: a view whose prior explains clearly
@@ -632,9 +672,12 @@ class PGOTracker:
             if not self.alive[v]:
                 self._initialize(frame, v, int(ref))
             elif dt > 0:
+                before = self.poses[v].copy()
+                q = (o.q_vel, o.q_yaw, o.q_walk, o.q_walk_yaw)
                 self.poses[v], self.cov[v] = propagate(self.poses[v], self.cov[v], frame, dt,
-                                                       int(ref), o.q_vel, o.q_yaw, o.q_walk,
-                                                       o.q_walk_yaw)
+                                                       int(ref), *q)
+                if self._joint is not None:
+                    self._joint.propagate(v, before, self.cov[v], frame, dt, int(ref), q)
             if ref != REF_MAP and self.alive[v] and self._single_tag(frame) and self.opt.resolve:
                 self.poses[v] = resolve_rotation(self.poses[v], frame, int(ref))
             if ref != REF_MAP and self.alive[v] and self.opt.mirror_check \
@@ -728,11 +771,35 @@ class PGOTracker:
             self._matchers[v] = make_matcher(self.opt.association, net=net)
         return self._matchers[v]
 
-    def _solve(self, problems, iterations: int | None = None,
-               bias: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _solve(self, problems, iterations: int | None = None, bias: float | None = None,
+               joint_prior: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Solve the views' problems in one batch and write the result into the state;
-        returns sanitized (poses, cov, valid) copies."""
-        return self._absorb(problems, *solve_problems(problems, self.opt, iterations, bias))
+        returns sanitized (poses, cov, valid) copies. With joint covariances (``joint_prior``
+        option) the views' priors enter jointly (unless ``joint_prior=False``: the problems'
+        own per-robot priors, as AnyAmber's RPGO takes EGAT's) and the solve's joint
+        covariances are kept."""
+        info = self._joint_information(problems) if joint_prior else None
+        x, cov, cost, joint = solve_problems_joint(
+            problems, self.opt, iterations, bias, info,
+            joint_covariance=self._joint is not None and bool(self._joint.expected))
+        out = self._absorb(problems, x, cov, cost)
+        if joint is not None and self._joint is not None:
+            for v, prob in enumerate(problems):
+                k = 4 * prob.num_base
+                if self.alive[v] and v in self._joint.expected:
+                    self._joint.absorb(v, prob.base_robots, joint[v, :k, :k], self.cov[v])
+            return self._snapshot()
+        return out
+
+    def _joint_information(self, problems) -> list | None:
+        """Per problem the joint information of its base robots (None where a view keeps
+        per-robot priors or its covariance is singular); None without joint covariances."""
+        if self._joint is None or self.opt.joint_prior == "none":
+            return None
+        views = self._joint.expected.keys()
+        info = [self._joint.information(v, prob.base_robots) if v in views else None
+                for v, prob in enumerate(problems)]
+        return info if any(i is not None for i in info) else None
 
     def _absorb(self, problems, x: np.ndarray, cov: np.ndarray,
                 mean_cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -765,12 +832,42 @@ def solve_problems(problems, opt: PGOOptions, iterations: int | None = None,
                    bias: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One batched LM solve of ``problems``: poses (P, B+1, 4), marginal covariances and the
     mean whitened squared residual per problem (P,) (the divergence test)."""
+    return solve_problems_joint(problems, opt, iterations, bias)[:3]
+
+
+def solve_problems_joint(problems, opt: PGOOptions, iterations: int | None = None,
+                         bias: float | None = None, information: list | None = None,
+                         joint_covariance: bool = False
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`solve_problems`; with ``information`` (per problem a (4K, 4K) joint information
+    of its K base robots, or None for its per-robot priors) the priors enter as one
+    :class:`~amber_loc.pgo.JointPrior`. With ``information`` or ``joint_covariance`` the
+    solve's joint covariances (P, 4(B+1), 4(B+1)) come back as a fourth result (else None)."""
     batch = batch_problems(problems)
-    x0, factors, fixed = batch_factors(batch, opt, bias=bias)
+    x0, factors, fixed = batch_factors(batch, opt, bias=bias, pose_prior=information is None)
+    prior = None if information is None else _joint_prior(batch, information)
     iters = opt.iterations if iterations is None else iterations
+    lm = LMOptions(max_iterations=iters, method=opt.method,  # type: ignore[arg-type]
+                   joint_covariance=prior is not None or joint_covariance)
     with single_thread():  # tiny dense systems: threading only adds contention
-        out = solve_pgo(x0, factors, fixed, LMOptions(max_iterations=iters,
-                                                      method=opt.method))  # type: ignore[arg-type]
+        out = solve_pgo(x0, factors, fixed, lm, joint_prior=prior)
     rows = batch.base_mask.sum(1) * 4 + batch.range_mask.sum(1) + 3 * batch.bearing_mask.sum(1)
     mean_cost = 2.0 * out.cost.numpy() / np.maximum(rows, 1)
-    return out.x.numpy(), out.covariance.numpy(), mean_cost
+    joint = None if out.joint_covariance is None else out.joint_covariance.numpy()
+    return out.x.numpy(), out.covariance.numpy(), mean_cost, joint
+
+
+def _joint_prior(batch: ProblemBatch, information: list) -> JointPrior:
+    """The batch's priors as one JointPrior over its B base slots: each problem's joint
+    information, or its per-robot prior covariances inverted (padded slots: zero)."""
+    p, b = batch.base_mask.shape
+    info = np.zeros((p, 4 * b, 4 * b))
+    for k, lam in enumerate(information):
+        nb = int(batch.base_mask[k].sum())
+        if lam is None:
+            c = batch.prior_cov[k, :nb] + np.eye(4) * 1e-9
+            for a, blk in enumerate(np.linalg.inv(c)):
+                info[k, 4 * a:4 * a + 4, 4 * a:4 * a + 4] = 0.5 * (blk + blk.T)
+        else:
+            info[k, :4 * nb, :4 * nb] = lam
+    return JointPrior(torch.as_tensor(batch.prior, dtype=torch.float64), torch.from_numpy(info))
