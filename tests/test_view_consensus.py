@@ -222,3 +222,48 @@ def test_cost_consensus_defaults_per_tracker_and_spec_overrides():
     assert get_tracker("anyamber").opt.cost_consensus
     off = get_tracker("anyamber", cost_consensus=False, bias=0.1)
     assert not off.opt.cost_consensus and off.opt.bias == 0.1
+
+
+@pytest.fixture(scope="module")
+def ring_seq():
+    return record("open_field", steps=25, seed=1, num_robots=5, num_anchors=0,
+                  tags_per_robot=2, task="formation")
+
+
+def _truth_views(seq, k):
+    """A PGO tracker run to frame ``k`` whose views are then set to the truth."""
+    t = _converged(seq, steps=k + 1)
+    for v in range(t.refs.size):
+        t.poses[v] = to_reference(_world(seq, k), _world(seq, k)[t.refs[v]])
+    return t
+
+
+@pytest.mark.parametrize("turned", [[1], [1, 3], []])
+def test_majority_consensus_restarts_views_that_leave_the_majority(ring_seq, turned):
+    """Collinear-tag robot-frame views: views turned 90 deg about their reference restart
+    from the view most others agree with, only while more than half agree (one turned view
+    of five: yes; two: still three agree; none turned: nothing moves)."""
+    t = _truth_views(ring_seq, 19)
+    for v in turned:
+        _turn_view(t, v, 90.0)
+    before = t.poses.copy()
+    t._share_by_majority()
+    for v in range(5):
+        assert _view_error(t, ring_seq, 19, v) < 0.3, (v, turned)
+    still = [v for v in range(5) if v not in turned]
+    assert np.array_equal(t.poses[still], before[still])
+
+
+def test_majority_consensus_needs_a_majority_and_ring_views(ring_seq, lab_seq):
+    t = _truth_views(ring_seq, 19)
+    for v in (1, 2, 3):  # three views turned alike-but-different: no view has > half agreeing
+        _turn_view(t, v, 40.0 * v)
+    before = t.poses.copy()
+    t._share_by_majority()
+    assert np.array_equal(t.poses, before)
+    assert PGOOptions().majority_consensus
+    single = _converged(lab_seq, majority_consensus=True)
+    calls = []
+    single._share_by_majority = lambda: calls.append(1)
+    single._share_views(lab_seq.frame(12))
+    assert calls == []  # single-tag layouts keep their own rules

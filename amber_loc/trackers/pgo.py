@@ -39,7 +39,10 @@ solved in ONE batched Levenberg-Marquardt call):
    (``cost_consensus``, :meth:`PGOTracker._share_by_cost`; lab-los / lab-nlos, six extra
    300-frame trajectories each: mean 1.626 / 2.087 -> 1.184 / 1.916 m, README);
    ``view_heading_check`` (off) runs the motion-heading fit in robot-frame views too
-   (:class:`~.heading.ViewHeadingCheck`; mixed there, README);
+   (:class:`~.heading.ViewHeadingCheck`; mixed there, README); robot-frame views of
+   collinear-tag robots instead restart a view that left the majority of views from the view
+   most others agree with (``majority_consensus``, :meth:`PGOTracker._share_by_majority`;
+   sim-spiral, test + 12 extra trajectories: PGO 1.321 -> 0.800 m, README);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
    whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
 
@@ -144,6 +147,7 @@ class PGOOptions(Checked):
     plane_mirror_check: bool = True
     view_consensus: bool = True
     cost_consensus: bool = True
+    majority_consensus: bool = True
     view_heading_check: bool = False
     revote_margin: int | None = 2
     warmup_frames: int = num(5, 0, integer=True)
@@ -152,6 +156,7 @@ class PGOOptions(Checked):
     def _check(self) -> None:
         for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
                      "plane_mirror_check", "view_consensus", "cost_consensus",
+                     "majority_consensus",
                      "view_heading_check"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
@@ -218,6 +223,11 @@ make ratios noisy)."""
 COST_GAP = 1.0
 """Mean disagreement (m) with the best view, re-expressed in the view's frame, above which
 :meth:`PGOTracker._share_by_cost` replaces a view."""
+MAJORITY_AGREE = 0.5
+"""Mean gap (m) within which two views agree for :meth:`PGOTracker._share_by_majority`."""
+MAJORITY_GAP = 1.0
+"""Mean gap (m) to the majority's view beyond which :meth:`PGOTracker._share_by_majority`
+restarts a view."""
 AGREE_GAIN = 0.3
 """Metres of mean disagreement a warm-up view must shed to take the other views' rotation
 (:meth:`PGOTracker._agree_turn`)."""
@@ -471,11 +481,14 @@ class PGOTracker:
         reference and every heading free, so a view that lost them never gets them back from
         its own solves. With several tags per robot the tag geometry pins headings locally,
         and re-expressing views through another view's heading (in sim-spiral often wrong
-        while still explaining the detections) made PGO worse there (2.68 -> 4.8 m)."""
+        while still explaining the detections) made PGO worse there (2.68 -> 4.8 m); there
+        :meth:`_share_by_majority` runs instead."""
         if not self.opt.view_consensus or self.refs.size < 2 or REF_MAP in self.refs \
-                or not self._single_tag(frame):
+                or not self.alive.all():
             return
-        if not self.alive.all():
+        if not self._single_tag(frame):
+            if self.opt.majority_consensus and mirror_ambiguous(frame.layout.tag_offsets):
+                self._share_by_majority()
             return
         if self.opt.cost_consensus:
             self._share_by_cost()
@@ -491,6 +504,25 @@ class PGOTracker:
             ref = int(self.refs[v])
             if assoc[best][ref].sum() < CONSENSUS_MIN_OWN:
                 continue
+            self._take_view(int(v), best)
+
+    def _share_by_majority(self) -> None:
+        """``majority_consensus``, robot-frame views of collinear-tag robots: when more than
+        half of the views agree with one view (mean gap below ``MAJORITY_AGREE`` m both ways,
+        :func:`view_gaps`; ties to the lower running cost), every view farther than
+        ``MAJORITY_GAP`` m from it restarts from it re-expressed. There the tag baseline fixes
+        each view's rotation and headings only weakly, so a view can settle in a wrong
+        configuration that fits its own frames as well as the right one (the costs do not rank
+        them), while most views settle right. Three or more views, all past the warm-up."""
+        if self.refs.size < 3 or (self._age <= self.opt.warmup_frames).any():
+            return
+        gaps = view_gaps(self.poses, self.refs)
+        gaps = np.maximum(gaps, gaps.T)
+        agree = (gaps < MAJORITY_AGREE).sum(1)
+        best = int(np.lexsort((self._cost_ema, -agree))[0])
+        if 2 * agree[best] <= self.refs.size:
+            return
+        for v in np.flatnonzero(gaps[:, best] > MAJORITY_GAP):
             self._take_view(int(v), best)
 
     def _share_by_cost(self) -> None:
