@@ -263,3 +263,28 @@ def test_joint_prior_is_off_by_default_and_validated():
     assert PGOTracker()._joint is None
     with pytest.raises(ValueError, match="joint_prior"):
         PGOOptions(joint_prior="yes")
+
+
+def test_an_edit_before_the_prediction_is_not_undone():
+    """A marginal edited between solve and prediction (the map-frame heading check resets a
+    heading variance there) survives: the joint covariance is reconciled before it is
+    predicted, so the predicted marginal is the edited one's prediction."""
+    from amber_loc.trackers.init import propagate as marginal_propagate
+    n = 2
+    jc = ViewJointCovariance(1, n)
+    cov = np.tile(np.diag([0.01, 0.01, 0.01, 0.001]), (n, 1, 1))
+    jc.cov[0] = _blockdiag(cov)
+    jc.cov[0][0:4, 4:8] = jc.cov[0][4:8, 0:4] = 0.001 * np.eye(4)
+    jc.expected[0] = cov.copy()
+    edited = cov.copy()
+    edited[1, 3, 3] = 0.1  # the heading check's reset of robot 1
+    poses = _poses(n, 2)
+    odo = OdometryMeasurements(np.full((n, 3), 0.3), np.full(n, 0.2), np.ones(n, bool))
+
+    class _F:
+        odometry = odo
+    _, after = marginal_propagate(poses, edited, _F, 0.1, REF_MAP, *Q)
+    jc.propagate(0, poses, edited, after, _F, 0.1, REF_MAP, Q)
+    b = jc.blocks(0)
+    assert np.allclose(b[1, :, 1, :], after[1], atol=1e-15)
+    assert float(np.abs(b[0, :, 1]).max()) == 0.0  # robot 1 lost its correlations

@@ -40,10 +40,14 @@ class ViewJointCovariance:
         n = self.cov.shape[1] // 4
         return self.cov[v].reshape(n, 4, n, 4)
 
-    def propagate(self, v: int, poses_before: np.ndarray, marginals: np.ndarray,
-                  frame: MeasurementFrame, dt: float, ref: int, q: tuple[float, ...]) -> None:
-        """Predict view ``v`` over ``dt`` (:func:`~.init.propagate_joint`); ``marginals``
-        (N, 4, 4) are what the tracker's own prediction wrote."""
+    def propagate(self, v: int, poses_before: np.ndarray, marginals_before: np.ndarray,
+                  marginals: np.ndarray, frame: MeasurementFrame, dt: float, ref: int,
+                  q: tuple[float, ...]) -> None:
+        """Predict view ``v`` over ``dt`` (:func:`~.init.propagate_joint`): first reconciled
+        with the marginals the prediction started from (``marginals_before``, N x 4 x 4:
+        steps before it, the map-frame heading check say, may have edited them), then
+        ``marginals`` are what the tracker's own prediction wrote."""
+        self.sync(v, marginals_before.copy())
         self.cov[v] = propagate_joint(self.cov[v], poses_before, frame, dt, ref, *q)
         self.expected[v] = marginals.copy()
 

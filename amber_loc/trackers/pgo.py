@@ -704,12 +704,13 @@ class PGOTracker:
             if not self.alive[v]:
                 self._initialize(frame, v, int(ref))
             elif dt > 0:
-                before = self.poses[v].copy()
+                before, cov_before = self.poses[v].copy(), self.cov[v].copy()
                 q = (o.q_vel, o.q_yaw, o.q_walk, o.q_walk_yaw)
                 self.poses[v], self.cov[v] = propagate(self.poses[v], self.cov[v], frame, dt,
                                                        int(ref), *q)
                 if self._joint is not None:
-                    self._joint.propagate(v, before, self.cov[v], frame, dt, int(ref), q)
+                    self._joint.propagate(v, before, cov_before, self.cov[v], frame, dt,
+                                          int(ref), q)
             if ref != REF_MAP and self.alive[v] and self._single_tag(frame) and self.opt.resolve:
                 self.poses[v] = resolve_rotation(self.poses[v], frame, int(ref))
             if ref != REF_MAP and self.alive[v] and self.opt.mirror_check \
