@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_finite, check_float, check_shape, check_tensor
+from .geometry import TWO_PI, wrap_angle
 
 __all__ = ["JointPrior"]
 
@@ -97,8 +98,7 @@ class JointPrior:
 
 def _error_t(x: Tensor, mean: Tensor) -> Tensor:
     d = x - mean
-    yaw = torch.remainder(d[..., 3] + math.pi, 2 * math.pi) - math.pi
-    return torch.cat((d[..., :3], yaw.unsqueeze(-1)), dim=-1)
+    return torch.cat((d[..., :3], wrap_angle(d[..., 3:])), dim=-1)
 
 
 def add_numpy(x: np.ndarray, mean: np.ndarray, info: np.ndarray, h: np.ndarray, g: np.ndarray,
@@ -108,7 +108,7 @@ def add_numpy(x: np.ndarray, mean: np.ndarray, info: np.ndarray, h: np.ndarray, 
     if k == 0:
         return
     e = x[:, :k] - mean
-    e[..., 3] = np.remainder(e[..., 3] + math.pi, 2 * math.pi) - math.pi
+    e[..., 3] = np.remainder(e[..., 3] + math.pi, TWO_PI) - math.pi  # as wrap_angle
     e = e.reshape(x.shape[0], 4 * k)
     le = np.einsum("bij,bj->bi", info, e)
     h[:, :4 * k, :4 * k] += info

@@ -345,10 +345,13 @@ def explained_counts(poses: np.ndarray, frame: MeasurementFrame,
     return ((err.min(2) < tol) & b.valid).sum(1)
 
 
-def propagate(poses: np.ndarray, cov: np.ndarray, frame: MeasurementFrame, dt: float,
-              ref: int, q_vel: float, q_yaw: float, q_walk: float,
-              q_walk_yaw: float) -> tuple[np.ndarray, np.ndarray]:
-    """Poses (N, 4) and covariances (N, 4, 4) of one view predicted by odometry over ``dt``."""
+def _motion(poses: np.ndarray, frame: MeasurementFrame, dt: float, q_vel: float, q_yaw: float,
+            q_walk: float, q_walk_yaw: float
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every robot of ``poses`` (N, 4) moved by its odometry over ``dt`` in the view's current
+    frame: the moved poses, the Jacobian d(new)/d(old) (N, 4, 4; a yaw error moves the position)
+    and the process noise variances of position and yaw (N,) each (``q_walk*`` without
+    odometry)."""
     o = frame.odometry
     v = np.where(o.valid[:, None], o.velocity, 0.0)
     w = np.where(o.valid, o.yaw_rate, 0.0)
@@ -358,22 +361,37 @@ def propagate(poses: np.ndarray, cov: np.ndarray, frame: MeasurementFrame, dt: f
     out[:, 1] += dt * (s * v[:, 0] + c * v[:, 1])
     out[:, 2] += dt * v[:, 2]
     out[:, 3] += dt * w
-    jac = np.tile(np.eye(4), (poses.shape[0], 1, 1))  # d(new)/d(old): yaw error moves position
+    jac = np.tile(np.eye(4), (poses.shape[0], 1, 1))
     jac[:, 0, 3] = dt * (-s * v[:, 0] - c * v[:, 1])
     jac[:, 1, 3] = dt * (c * v[:, 0] - s * v[:, 1])
     qv = np.where(o.valid, q_vel, q_walk) ** 2 * dt
     qw = np.where(o.valid, q_yaw, q_walk_yaw) ** 2 * dt
+    return out, jac, qv, qw
+
+
+def _into_reference(out: np.ndarray, ref: int) -> tuple[np.ndarray, np.ndarray]:
+    """Moved poses re-expressed in the moved reference's frame (the reference at the origin)
+    and the rotation (4, 4) that carries covariances there."""
+    new_ref = out[ref].copy()
+    out = to_reference(out, new_ref)
+    cr, sr = np.cos(new_ref[3]), np.sin(new_ref[3])
+    rot = np.eye(4)
+    rot[:2, :2] = [[cr, sr], [-sr, cr]]
+    out[ref] = 0.0
+    return out, rot
+
+
+def propagate(poses: np.ndarray, cov: np.ndarray, frame: MeasurementFrame, dt: float,
+              ref: int, q_vel: float, q_yaw: float, q_walk: float,
+              q_walk_yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, 4) and covariances (N, 4, 4) of one view predicted by odometry over ``dt``."""
+    out, jac, qv, qw = _motion(poses, frame, dt, q_vel, q_yaw, q_walk, q_walk_yaw)
     cov = jac @ cov @ np.swapaxes(jac, 1, 2)
     cov[:, [0, 1, 2], [0, 1, 2]] += qv[:, None]
     cov[:, 3, 3] += qw
     if ref != REF_MAP:  # the frame moved with the reference robot
-        new_ref = out[ref].copy()
-        out = to_reference(out, new_ref)
-        cr, sr = np.cos(new_ref[3]), np.sin(new_ref[3])
-        rot = np.eye(4)
-        rot[:2, :2] = [[cr, sr], [-sr, cr]]
+        out, rot = _into_reference(out, ref)
         cov = rot @ cov @ rot.T
-        out[ref] = 0.0
     out[:, 3] = (out[:, 3] + np.pi) % (2 * np.pi) - np.pi
     return out, cov
 
@@ -391,26 +409,15 @@ def propagate_joint(jcov: np.ndarray, poses: np.ndarray, frame: MeasurementFrame
     \partial(t_x, t_y, t_z, \theta) = [[-1, 0, 0, y_j], [0, -1, 0, -x_j], [0, 0, -1, 0],
     [0, 0, 0, -1]]` (zero for the reference itself, which stays at the origin)."""
     n = poses.shape[0]
-    o = frame.odometry
-    v = np.where(o.valid[:, None], o.velocity, 0.0)
-    c, s = np.cos(poses[:, 3]), np.sin(poses[:, 3])
-    f = np.tile(np.eye(4), (n, 1, 1))
-    f[:, 0, 3] = dt * (-s * v[:, 0] - c * v[:, 1])
-    f[:, 1, 3] = dt * (c * v[:, 0] - s * v[:, 1])
-    qv = np.where(o.valid, q_vel, q_walk) ** 2 * dt
-    qw = np.where(o.valid, q_yaw, q_walk_yaw) ** 2 * dt
+    out, f, qv, qw = _motion(poses, frame, dt, q_vel, q_yaw, q_walk, q_walk_yaw)
     q = np.zeros((n, 4, 4))
     q[:, [0, 1, 2], [0, 1, 2]] = qv[:, None]
     q[:, 3, 3] = qw
     g = None
     if ref != REF_MAP:
-        yaw = poses[ref, 3] + dt * (o.yaw_rate[ref] if o.valid[ref] else 0.0)
-        cr, sr = np.cos(yaw), np.sin(yaw)
-        rot = np.eye(4)
-        rot[:2, :2] = [[cr, sr], [-sr, cr]]
+        new, rot = _into_reference(out, ref)
         f = rot @ f
         q = rot @ q @ rot.T
-        new, _ = propagate(poses, np.zeros((n, 4, 4)), frame, dt, ref, 0.0, 0.0, 0.0, 0.0)
         g = np.zeros((n, 4, 4))
         g[:, [0, 1, 2, 3], [0, 1, 2, 3]] = -1.0
         g[:, 0, 3], g[:, 1, 3] = new[:, 1], -new[:, 0]

@@ -815,14 +815,7 @@ class PGOTracker:
         x, cov, cost, joint = solve_problems_joint(
             problems, self.opt, iterations, bias, info,
             joint_covariance=self._joint is not None and bool(self._joint.expected))
-        out = self._absorb(problems, x, cov, cost)
-        if joint is not None and self._joint is not None:
-            for v, prob in enumerate(problems):
-                k = 4 * prob.num_base
-                if self.alive[v] and v in self._joint.expected:
-                    self._joint.absorb(v, prob.base_robots, joint[v, :k, :k], self.cov[v])
-            return self._snapshot()
-        return out
+        return self._absorb(problems, x, cov, cost, joint)
 
     def _joint_information(self, problems) -> list | None:
         """Per problem the joint information of its base robots (None where a view keeps
@@ -834,10 +827,11 @@ class PGOTracker:
                 for v, prob in enumerate(problems)]
         return info if any(i is not None for i in info) else None
 
-    def _absorb(self, problems, x: np.ndarray, cov: np.ndarray,
-                mean_cost: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _absorb(self, problems, x: np.ndarray, cov: np.ndarray, mean_cost: np.ndarray,
+                joint: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Write solved poses (P, B+1, 4) / covariances into the state (a view whose solve
-        diverged is re-initialized next frame); returns sanitized copies."""
+        diverged is re-initialized next frame), and ``joint`` covariances (P, 4(B+1), 4(B+1))
+        into the joint state of the views that keep one; returns sanitized copies."""
         for v, prob in enumerate(problems):
             nb = prob.num_base
             ok = np.isfinite(x[v, :nb]).all() and mean_cost[v] < self.opt.divergence_cost
@@ -850,6 +844,9 @@ class PGOTracker:
             good = np.isfinite(c).all((-1, -2))
             self.cov[v][prob.base_robots] = np.where(good[:, None, None], c,
                                                      self.cov[v][prob.base_robots])
+            if joint is not None and self._joint is not None and v in self._joint.expected:
+                k = 4 * nb
+                self._joint.absorb(v, prob.base_robots, joint[v, :k, :k], self.cov[v])
         return self._snapshot()
 
     def _snapshot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
