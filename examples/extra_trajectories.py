@@ -23,13 +23,13 @@ import numpy as np
 import torch
 
 
-def trajectories(scene: str, count: int, frames: int) -> list[Any]:
-    """``count`` extra trajectories of ``scene`` (test seed + 1000 k)."""
+def trajectories(scene: str, count: int, frames: int, skip: int = 0) -> list[Any]:
+    """``count`` extra trajectories of ``scene`` (test seed + 1000 k, k = skip + 1, ...)."""
     from amber_loc.data.scenes import load_scene, rollout
     sc = load_scene(scene)
     seed = sc.split("test").seed
     return [rollout(sc, seed + 1000 * k, frames, name=f"{scene}/extra{k}").sequence
-            for k in range(1, count + 1)]
+            for k in range(skip + 1, skip + count + 1)]
 
 
 def make(spec: str, scene: str, bias: float) -> Any:
@@ -45,22 +45,24 @@ def make(spec: str, scene: str, bias: float) -> Any:
 
 def main(scenes: str = "lab-los,lab-nlos", count: int = 3, frames: int = 250,
          variants: str = "pgo;pgo:view_consensus=false:revote_margin=null",
-         json_path: str | None = None, with_test: bool = False) -> list[dict[str, Any]]:
+         json_path: str | None = None, with_test: bool = False,
+         skip: int = 0) -> list[dict[str, Any]]:
     """Every variant on ``count`` extra trajectories of each scene (with ``with_test``, the
-    scene's test trajectory, its first ``frames`` frames, comes first in ``rmse_m``)."""
+    scene's test trajectory, its first ``frames`` frames, comes first in ``rmse_m``); ``skip``
+    leaves out the first ``skip`` extra trajectories (a held-out set: ``--skip 12``)."""
     from amber_loc.evaluate import frame_errors, run_tracker
     from amber_loc.suite import calibrate, scene_case
     torch.set_num_threads(1)
     rows = []
     for scene in [s.strip() for s in scenes.split(",") if s.strip()]:
         case = scene_case(scene, frames if with_test else 1)
-        seqs = ([case.test] if with_test else []) + trajectories(scene, count, frames)
+        seqs = ([case.test] if with_test else []) + trajectories(scene, count, frames, skip)
         bias = calibrate(case.finetune).bias
         for spec in [v.strip() for v in variants.split(";") if v.strip()]:
             rmse = [frame_errors(run_tracker(make(spec, scene, bias), s), s).rmse for s in seqs]
             rows.append({"scene": scene, "variant": spec, "rmse_m": rmse,
                          "mean_rmse_m": float(np.mean(rmse)), "frames": frames,
-                         "with_test": with_test})
+                         "with_test": with_test, "skip": skip})
             print(f"{scene:10s} {spec:60s} mean {np.mean(rmse):.3f} m  "
                   + " ".join(f"{r:.3f}" for r in rmse), flush=True)
     if json_path:
@@ -78,5 +80,7 @@ if __name__ == "__main__":
     ap.add_argument("--json", default=None)
     ap.add_argument("--with-test", action="store_true",
                     help="run the scene's test trajectory too (first in each row)")
+    ap.add_argument("--skip", type=int, default=0,
+                    help="leave out the first SKIP extra trajectories (held-out sets)")
     a = ap.parse_args()
-    main(a.scenes, a.trajectories, a.frames, a.variants, a.json, a.with_test)
+    main(a.scenes, a.trajectories, a.frames, a.variants, a.json, a.with_test, a.skip)

@@ -89,7 +89,8 @@ def test_explained_counts_equal_the_current_counts_of_yaw_vote(lab_seq):
 @pytest.mark.parametrize("margin", [2, None])
 def test_a_confident_wrong_heading_is_re_voted(lab_seq, margin):
     """A robot's heading turned by 100 degrees with a tight variance: only the re-vote turns
-    it back (its detections no longer match anything, so the solve never sees them)."""
+    it back (its detections no longer match anything, so the solve never sees them), once the
+    same turn is proposed in a second frame (``revote_frames=2``, test_revote.py)."""
     t = _converged(lab_seq, revote_margin=margin, view_consensus=True)
     t.opt = replace(t.opt, view_consensus=False)  # the re-vote alone
     v = 0
@@ -99,7 +100,8 @@ def test_a_confident_wrong_heading_is_re_voted(lab_seq, margin):
     t.poses[v][j, 3] += np.radians(100.0)
     t.cov[v][j, 3, 3] = 1e-4
     t.update(lab_seq.frame(13))
-    rel = to_reference(_world(lab_seq, 13), _world(lab_seq, 13)[ref])
+    t.update(lab_seq.frame(14))
+    rel = to_reference(_world(lab_seq, 14), _world(lab_seq, 14)[ref])
     err = np.degrees(abs(np.angle(np.exp(1j * (t.poses[v][j, 3] - rel[j, 3])))))
     assert (err < 10.0) if margin else (err > 45.0), err
 

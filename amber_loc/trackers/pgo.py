@@ -30,7 +30,10 @@ solved in ONE batched Levenberg-Marquardt call):
    (``mirror_check``, :func:`~.init.resolve_mirror`);
    single-tag robot-frame views only (ranges say nothing about rotations and headings there):
    a robot whose own detections a different heading explains at least ``revote_margin`` (2)
-   better gets that heading (:meth:`PGOTracker._vote_uncertain_yaws`), and a view that explains
+   better, in ``revote_frames`` (2) frames proposing the same turn, gets that heading
+   (:meth:`PGOTracker._vote_uncertain_yaws`, :class:`~.revote.PendingRevotes`: clutter lined
+   up with two robots rarely repeats; lab-nlos, test + 12 extra trajectories, 1.865 -> 1.083
+   m, lab-los 0.921 -> 0.987, README), and a view that explains
    clearly fewer of the frame's detections than the best view restarts from the best view
    re-expressed in its own frame (``view_consensus``, :meth:`PGOTracker._share_views`); both
    measured on lab-los / lab-nlos over three extra trajectories each (README); and a view
@@ -100,6 +103,7 @@ from .init import (
 )
 from .joint_state import ViewJointCovariance
 from .plane_mirror import AnchorMirrorCheck
+from .revote import PendingRevotes
 
 __all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread",
            "solve_problems", "view_in_frame"]
@@ -150,6 +154,7 @@ class PGOOptions(Checked):
     majority_consensus: bool = True
     view_heading_check: bool = False
     revote_margin: int | None = 2
+    revote_frames: int = num(2, 1, integer=True)
     warmup_frames: int = num(5, 0, integer=True)
     joint_prior: str = choice("none", "none", "ring", "weak", "all")
 
@@ -336,6 +341,7 @@ class PGOTracker:
         self._headings: dict[int, MotionHeadingCheck] = {}  # per map-frame view
         self._plane_mirrors: dict[int, AnchorMirrorCheck] = {}  # per map view, coplanar anchors
         self._joint: ViewJointCovariance | None = None  # joint_prior: per-view covariances
+        self._revotes = PendingRevotes(0, 0, self.opt.revote_frames)
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -429,6 +435,8 @@ class PGOTracker:
             self._age = np.zeros(refs.size, np.int64)
             self._turn_score = np.zeros((refs.size, TURNS.size))
             self._joint = None
+            self._revotes = PendingRevotes(refs.size, n, self.opt.revote_frames)
+        self._revotes.tick()
         dt = 0.0 if self.t_prev is None else frame.time - self.t_prev
         self.t_prev = frame.time
         if dt > self.opt.reinit_gap or dt < 0:
@@ -603,6 +611,7 @@ class PGOTracker:
         mirrored): its motion-heading windows start again."""
         if v in self._headings:
             self._headings[v].restart(self.poses[v])
+        self._revotes.clear(v)
 
     def _fresh_heading(self, v: int, robots, yaw) -> None:
         """Give ``robots`` of view ``v`` a new heading ``yaw``: uncorrelated, variance 0.1 rad^2
@@ -738,11 +747,12 @@ class PGOTracker:
         detections; with ``revote_margin``, a known heading is replaced when a proposal
         explains at least ``revote_margin`` more of the robot's detections than it does
         (a confident but wrong heading never matches its detections again, so nothing else
-        would correct it). The re-vote runs in single-tag robot-frame views only (map-frame
-        views have the motion check, ``heading_check``), where headings rest
-        on bearings alone; with several tags the tag ranges fix headings, and re-voting them
-        from anonymous detections made PGO worse on sim-spiral (4.48 -> 5.15 m, three
-        extra trajectories)."""
+        would correct it), once ``revote_frames`` proposals within a few frames agree on
+        the turn (:class:`~.revote.PendingRevotes`). The re-vote runs in single-tag
+        robot-frame views only (map-frame views have the motion check, ``heading_check``),
+        where headings rest on bearings alone; with several tags the tag ranges fix
+        headings, and re-voting them from anonymous detections made PGO worse on sim-spiral
+        (4.48 -> 5.15 m, three extra trajectories)."""
         n = frame.layout.num_robots
         margin = self.opt.revote_margin
         seen = frame.bearings.valid.sum(1)
@@ -758,8 +768,10 @@ class PGOTracker:
             yaw, best, now = yaw_vote(self.poses[v], frame, int(j))
             if unsure:
                 ok = best >= 2 or (n == 2 and best >= 1)
-            else:
-                ok = margin is not None and best >= max(2, now + margin)
+            else:  # a confident heading turns only when the turn repeats (PendingRevotes)
+                ok = margin is not None and best >= max(2, now + margin) and \
+                    self._revotes.propose(v, int(j), float(np.angle(np.exp(
+                        1j * (yaw - self.poses[v][j, 3])))))
             if ok and yaw != self.poses[v][j, 3]:
                 self._fresh_heading(v, j, yaw)
 
@@ -780,6 +792,7 @@ class PGOTracker:
         self.alive[v] = True
         self._age[v] = 0
         self._turn_score[v] = 0.0
+        self._revotes.clear(v)
 
     def _association(self, frame: MeasurementFrame, v: int,
                      truth: GroundTruth | None) -> np.ndarray | None:
