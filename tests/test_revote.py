@@ -91,3 +91,23 @@ def test_revote_options_are_validated():
         PGOOptions(revote_frames=0)
     with pytest.raises(ValueError, match=r"PGOOptions.revote_frames=1.5"):
         PGOOptions(revote_frames=1.5)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_the_reference_re_vote_turns_a_view_rotated_about_its_reference_back(lab_seq, on):
+    """View 0 turned by 40 degrees about its reference (beyond the association gate, so no
+    bearing factor sees it again, and no range ever does): with ``revote_reference`` the
+    reference's own detections turn it back within two frames."""
+    from amber_loc.trackers.init import rotate_view
+    t = PGOTracker(PGOOptions(revote_reference=on))
+    for k in range(13):
+        t.update(lab_seq.frame(k))
+    t.opt = replace(t.opt, view_consensus=False, cost_consensus=False)
+    v, ref = 0, int(t.refs[0])
+    t.poses[v], t.cov[v] = rotate_view(t.poses[v], t.cov[v], ref, np.radians(40.0))
+    for k in (13, 14, 15):
+        t.update(lab_seq.frame(k))
+    world = np.column_stack([lab_seq.truth(15).position, lab_seq.truth(15).yaw])
+    err = float(np.linalg.norm(t.poses[v][:, :2] - to_reference(world, world[ref])[:, :2],
+                               axis=1).mean())
+    assert (err < 0.3) if on else (err > 0.6), err

@@ -33,7 +33,11 @@ solved in ONE batched Levenberg-Marquardt call):
    better, in ``revote_frames`` (2) frames proposing the same turn, gets that heading
    (:meth:`PGOTracker._vote_uncertain_yaws`, :class:`~.revote.PendingRevotes`: clutter lined
    up with two robots rarely repeats; lab-nlos, test + 12 extra trajectories, 1.865 -> 1.083
-   m, lab-los 0.921 -> 0.987, README), and a view that explains
+   m, lab-los 0.921 -> 0.987, README); optionally the reference's own detections re-vote
+   its heading the same way, which turns the whole view about it (``revote_reference``,
+   :meth:`PGOTracker._revote_reference`; off: passively 0.993 / 0.903 m there, but in the
+   anchor-free lab's control loop AnyAmber's task success fell from 0.55 to 0.17, README),
+   and a view that explains
    clearly fewer of the frame's detections than the best view restarts from the best view
    re-expressed in its own frame (``view_consensus``, :meth:`PGOTracker._share_views`); both
    measured on lab-los / lab-nlos over three extra trajectories each (README); and a view
@@ -155,13 +159,14 @@ class PGOOptions(Checked):
     view_heading_check: bool = False
     revote_margin: int | None = 2
     revote_frames: int = num(2, 1, integer=True)
+    revote_reference: bool = False
     warmup_frames: int = num(5, 0, integer=True)
     joint_prior: str = choice("none", "none", "ring", "weak", "all")
 
     def _check(self) -> None:
         for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
                      "plane_mirror_check", "view_consensus", "cost_consensus",
-                     "majority_consensus",
+                     "majority_consensus", "revote_reference",
                      "view_heading_check"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
@@ -763,6 +768,7 @@ class PGOTracker:
             todo |= seen - explained_counts(self.poses[v], frame) >= margin
         for j in np.flatnonzero(todo):
             if j == ref:
+                self._revote_reference(frame, v, ref)
                 continue
             unsure = bool(unsure_all[j])
             yaw, best, now = yaw_vote(self.poses[v], frame, int(j))
@@ -774,6 +780,20 @@ class PGOTracker:
                         1j * (yaw - self.poses[v][j, 3])))))
             if ok and yaw != self.poses[v][j, 3]:
                 self._fresh_heading(v, j, yaw)
+
+    def _revote_reference(self, frame: MeasurementFrame, v: int, ref: int) -> None:
+        """``revote_reference``: the reference's own detections re-vote its heading like any
+        other robot's (:func:`~.init.yaw_vote`, ``revote_margin``, ``revote_frames``); the
+        reference's heading is the view's frame, so the view turns about it instead
+        (:func:`~.init.rotate_view`): a view rotated about its reference by more than the
+        association gate never matches those detections again."""
+        margin = self.opt.revote_margin
+        if not self.opt.revote_reference or margin is None:
+            return
+        yaw, best, now = yaw_vote(self.poses[v], frame, ref)
+        if best >= max(2, now + margin) and self._revotes.propose(v, ref, yaw):
+            self.poses[v], self.cov[v] = rotate_view(self.poses[v], self.cov[v], ref, -yaw)
+            self._moved_view(v)
 
     def _initialize(self, frame: MeasurementFrame, v: int, ref: int) -> None:
         s_pos, s_yaw = self.opt.init_sigma
