@@ -80,6 +80,11 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     rows = _load("extra_trajectories").main(scenes="square", count=1, frames=6, variants="pgo",
                                             with_test=True)
     assert len(rows[0]["rmse_m"]) == 2 and rows[0]["with_test"]
+    held = _load("extra_trajectories").main(scenes="square", count=1, frames=6, variants="pgo",
+                                            skip=1)  # extra trajectory 2 only
+    assert held[0]["skip"] == 1
+    both = _load("extra_trajectories").main(scenes="square", count=2, frames=6, variants="pgo")
+    assert held[0]["rmse_m"] == both[0]["rmse_m"][1:]  # skip 1 = the second of two
     for n in names:
         assert hasattr(_load(n), "main"), n
 
