@@ -73,7 +73,7 @@ import numpy as np
 import torch
 
 from amber_env.checked import Checked, choice, num
-from amber_env.geometry import body_to_world
+from amber_env.geometry import body_to_world, wrap_angle
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from ..pgo import (
@@ -774,12 +774,18 @@ class PGOTracker:
             yaw, best, now = yaw_vote(self.poses[v], frame, int(j))
             if unsure:
                 ok = best >= 2 or (n == 2 and best >= 1)
-            else:  # a confident heading turns only when the turn repeats (PendingRevotes)
-                ok = margin is not None and best >= max(2, now + margin) and \
-                    self._revotes.propose(v, int(j), float(np.angle(np.exp(
-                        1j * (yaw - self.poses[v][j, 3])))))
+            else:
+                ok = self._revote_agreed(v, int(j), yaw, best, now)
             if ok and yaw != self.poses[v][j, 3]:
                 self._fresh_heading(v, j, yaw)
+
+    def _revote_agreed(self, v: int, j: int, yaw: float, best: int, now: int) -> bool:
+        """A confident heading of robot ``j`` in view ``v`` turns to ``yaw`` when the proposal
+        explains at least ``revote_margin`` more of its detections than the current heading
+        (``now``; ``best`` at least 2) and the turn repeats (:class:`~.revote.PendingRevotes`)."""
+        margin = self.opt.revote_margin
+        return margin is not None and best >= max(2, now + margin) and \
+            self._revotes.propose(v, j, float(wrap_angle(yaw - self.poses[v][j, 3])))
 
     def _revote_reference(self, frame: MeasurementFrame, v: int, ref: int) -> None:
         """``revote_reference``: the reference's own detections re-vote its heading like any
@@ -787,11 +793,10 @@ class PGOTracker:
         reference's heading is the view's frame, so the view turns about it instead
         (:func:`~.init.rotate_view`): a view rotated about its reference by more than the
         association gate never matches those detections again."""
-        margin = self.opt.revote_margin
-        if not self.opt.revote_reference or margin is None:
+        if not self.opt.revote_reference:
             return
         yaw, best, now = yaw_vote(self.poses[v], frame, ref)
-        if best >= max(2, now + margin) and self._revotes.propose(v, ref, yaw):
+        if self._revote_agreed(v, ref, yaw, best, now):  # (the reference's own yaw is 0)
             self.poses[v], self.cov[v] = rotate_view(self.poses[v], self.cov[v], ref, -yaw)
             self._moved_view(v)
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from amber_env.geometry import wrap_angle
+
 __all__ = ["PendingRevotes"]
 
 
@@ -35,7 +37,7 @@ class PendingRevotes:
         self.frames, self.agree, self.window = int(frames), float(agree), int(window)
         self.turn = np.zeros((views, robots))
         self.count = np.zeros((views, robots), np.int64)
-        self.seen = np.full((views, robots), -(10 ** 9), np.int64)  # frame of the last proposal
+        self.seen = np.zeros((views, robots), np.int64)  # frame of the last proposal
         self.now = 0
 
     def tick(self) -> None:
@@ -46,9 +48,9 @@ class PendingRevotes:
         """Robot ``j`` of view ``v``: a re-vote proposes turning its heading by ``turn`` rad.
         True when this is the ``frames``-th agreeing proposal (the pending one is cleared)."""
         fresh = self.now - self.seen[v, j] > self.window
-        same = abs(np.angle(np.exp(1j * (turn - self.turn[v, j])))) < self.agree
-        self.count[v, j] = 1 if fresh or not same or self.count[v, j] == 0 else \
-            self.count[v, j] + 1
+        same = abs(float(wrap_angle(turn - self.turn[v, j]))) < self.agree
+        pending = self.count[v, j] > 0 and same and not fresh
+        self.count[v, j] = self.count[v, j] + 1 if pending else 1
         self.turn[v, j], self.seen[v, j] = turn, self.now
         if self.count[v, j] < self.frames:
             return False
@@ -57,8 +59,6 @@ class PendingRevotes:
 
     def clear(self, v: int, j: int | slice = slice(None)) -> None:
         """Forget the pending proposals of robot ``j`` (default: every robot) of view ``v``
-        (a view this table does not size yet has none)."""
-        if v >= self.count.shape[0]:
-            return
-        self.count[v, j] = 0
-        self.seen[v, j] = -(10 ** 9)
+        (a view this table does not size yet has none; a zero count is no proposal)."""
+        if v < self.count.shape[0]:
+            self.count[v, j] = 0
