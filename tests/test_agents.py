@@ -14,7 +14,7 @@ from agents.callbacks import (
     atomic_save,
     value_parameter_names,
 )
-from agents.config import TrainConfig, load_train_config
+from agents.config import CONFIG_DIR, TrainConfig, load_train_config
 from agents.evaluate import (
     evaluate,
     mean_interval,
@@ -26,6 +26,7 @@ from agents.policy import NeighbourSetExtractor
 from agents.train import make_env_fn, make_model, make_vec_env, train
 from agents.vec_env import SwarmVecEnv, obs_dim
 from amber.cli import main as cli_main
+from amber_env import swarm_v0
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")  # conftest
 
@@ -49,6 +50,18 @@ def test_config_is_strict(tmp_path):
     for name in ("formation_4_oracle", "formation_4_pgo", "formation_4_anyamber", "curriculum",
                  "tiny"):
         assert load_train_config(name).name.startswith(name.split("_4")[0])
+
+
+@pytest.mark.parametrize("path", sorted(CONFIG_DIR.glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_train_config_loads_and_builds_its_env(path):
+    """Every committed train config (discovered, as the scenario tests discover scenarios)
+    parses strictly and its env overrides build the env of its first stage."""
+    cfg = load_train_config(path)
+    assert cfg.name == path.stem
+    env = swarm_v0.parallel_env(cfg.scenario, **cfg.env_kwargs(cfg.robots[0]))
+    obs, _ = env.reset(seed=0)
+    assert len(obs) == cfg.robots[0]
+    env.close()
 
 
 def test_vec_env_slots_padding_and_dead_slots(tmp_path):

@@ -427,3 +427,34 @@ def test_joint_prior_in_cpgo_keeps_rpgo_per_robot_and_refuses_batching(torch_one
             assert np.array_equal(b[np.arange(n), :, np.arange(n), :], tr.cov[v])
     with pytest.raises(ValueError, match="joint_prior"):
         update_many([tr, AnyAmberTracker(model, opt)], [seq.frame(0), seq.frame(0)])
+
+
+class _StubStream:
+    """A range stream whose GRU output is the raw range plus ``offset``, with sigma ``sigma``."""
+
+    def __init__(self, offset: float, sigma: float) -> None:
+        self.offset, self.sigma = offset, sigma
+
+    def update(self, frame):
+        value = np.where(frame.ranges.valid, frame.ranges.value + self.offset, np.nan)
+        return value, np.full(value.shape, self.sigma)
+
+
+@pytest.mark.parametrize("noise", [True, False])
+def test_raw_gate_adds_the_raw_range_noise_to_the_gru_sigma(anchored, model, noise):
+    """An over-confident GRU (sigma 0.02 m, 0.15 m off) vets raw ranges against the sigma of
+    the difference, sqrt(0.02^2 + 0.1^2): kept with ``raw_gate_noise``, dropped on 0.02 alone;
+    0.5 m off is dropped either way."""
+    opts = AnyAmberOptions(raw_gate_noise=noise, pgo=replace(AnyAmberOptions().pgo,
+                                                              gate_sigma=None, range_sigma=0.1))
+    tr = AnyAmberTracker(model, opts)
+    tr.reset()
+    frame = anchored.frame(0)
+    ok = frame.ranges.valid
+    assert ok.sum() >= 4
+    tr._stream = _StubStream(0.15, 0.02)
+    value, sigma, _ = tr._ranges(frame)
+    assert np.isfinite(value[ok]).all() == noise and np.isnan(value[ok]).all() != noise
+    np.testing.assert_allclose(sigma, 0.1)
+    tr._stream = _StubStream(0.5, 0.02)
+    assert np.isnan(tr._ranges(frame)[0][ok]).all()

@@ -10,7 +10,8 @@ batched call per stage:
 2. **Ranges**: the sensor-embedded GRU filters each range slot's last ``window`` raw values into
    a range and a variance (:class:`~amber_loc.nn.range_stream.RangeStream`); by default
    (``range_mode="raw"``) a raw range (minus the calibrated bias) is kept when it lies within
-   ``raw_gate`` GRU sigmas of the GRU's range, with ``filtered`` the GRU's range and variance
+   ``raw_gate`` sigmas of the GRU's range (the sigma of the difference: the GRU's and the raw
+   range's, ``raw_gate_noise``), with ``filtered`` the GRU's range and variance
    replace it (the paper); ranges whose innovation against the prior exceeds ``gate_sigma`` are
    dropped. Without the GRU the raw ranges minus the calibrated bias are used with a fixed
    sigma.
@@ -83,10 +84,15 @@ class AnyAmberOptions(Checked):
             fixed 0.1 m of raw ranges; the GRU's own sigmas would be out of its training
             distribution); ``None`` passes the GRU's sigmas through.
         range_mode: ``"raw"`` (default: the raw range minus the calibrated bias with
-            ``pgo.range_sigma``, kept only within ``raw_gate`` GRU sigmas of the GRU's range: the
+            ``pgo.range_sigma``, kept only within ``raw_gate`` sigmas of the GRU's range: the
             GRU vets, no filter lag) or ``"filtered"`` (the paper: the GRU's range and sigma
             replace the raw range). Raw was better on all eight test scenes (README, Table II
             and design alternative (a)) and in the control loop.
+        raw_gate_noise: the vetting gate's sigma is that of the difference raw - GRU range,
+            ``sqrt(sigma_gru^2 + pgo.range_sigma^2)`` (the default), not the GRU's sigma
+            alone: after one trajectory of tuning the GRU's sigmas shrink below its test
+            errors (sim-circle: median 0.039 m against 0.099 m of error) and a gate on them
+            alone dropped 30 % of good raw ranges (README, design alternative (g)).
         rpgo_prior: ``"egat"`` (the paper): RPGO's pose prior is EGAT's output with
             EGAT's variances; ``"fused"``: EGAT's output enters as a measurement of the pose,
             fused in information form with the odometry-propagated prior (CPGO's input)
@@ -120,6 +126,7 @@ class AnyAmberOptions(Checked):
     egat_range_sigma: float | None = 0.1
     range_mode: str = choice("raw", "filtered", "raw")
     raw_gate: float = num(3.0, 0.0, lo_open=True)
+    raw_gate_noise: bool = True
     egat_observed_only: bool = True
     egat_gate: float | None = None
     rpgo_prior: str = choice("map-fused", "egat", "fused", "map-fused")
@@ -127,7 +134,8 @@ class AnyAmberOptions(Checked):
     pgo: PGOOptions = field(default_factory=PGOOptions)
 
     def _check(self) -> None:
-        for name in ("gru", "cpgo", "egat", "rpgo", "egat_observed_only", "fuse_single_tag"):
+        for name in ("gru", "cpgo", "egat", "rpgo", "egat_observed_only", "fuse_single_tag",
+                     "raw_gate_noise"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"AnyAmberOptions.{name}={getattr(self, name)!r} must be a bool")
         if not (self.cpgo or self.egat or self.rpgo):
@@ -304,7 +312,8 @@ class AnyAmberTracker(PGOTracker):
         sigma = np.maximum(np.nan_to_num(sigma, nan=1.0), self.aopt.range_sigma_floor)
         if self.aopt.range_mode == "raw":  # the GRU vets each raw range instead of replacing it
             raw = frame.ranges.value - self.opt.bias
-            off = np.abs(raw - np.nan_to_num(value, nan=np.inf)) > self.aopt.raw_gate * sigma
+            gate = np.hypot(sigma, self.opt.range_sigma) if self.aopt.raw_gate_noise else sigma
+            off = np.abs(raw - np.nan_to_num(value, nan=np.inf)) > self.aopt.raw_gate * gate
             value = np.where(np.isnan(value) | off, np.nan, raw)
             sigma = np.full_like(sigma, self.opt.range_sigma)
         if self.opt.gate_sigma is None:
