@@ -45,11 +45,14 @@ solved in ONE batched Levenberg-Marquardt call):
    reference sees nothing, its rotation fixed only by motion) restarts from the best view
    (``cost_consensus``, :meth:`PGOTracker._share_by_cost`; lab-los / lab-nlos, six extra
    300-frame trajectories each: mean 1.626 / 2.087 -> 1.184 / 1.916 m, README);
-   ``view_heading_check`` (off) runs the motion-heading fit in robot-frame views too
-   (:class:`~.heading.ViewHeadingCheck`; mixed there, README); robot-frame views of
-   collinear-tag robots instead restart a view that left the majority of views from the view
-   most others agree with (``majority_consensus``, :meth:`PGOTracker._share_by_majority`;
-   sim-spiral, test + 12 extra trajectories: PGO 1.321 -> 0.800 m, README);
+   ``single_tag_heading_check`` (on) runs the motion-heading fit in robot-frame views of
+   single-tag robots too, ``view_heading_check`` (off) in every robot-frame view
+   (:class:`~.heading.ViewHeadingCheck`; lab-los / lab-nlos, test + 12 extra trajectories:
+   PGO 0.987 / 1.083 -> 0.845 / 1.011 m; with two tags, sim-spiral, mixed; README);
+   robot-frame views of collinear-tag robots instead restart a view that left the majority
+   of views from the view most others agree with (``majority_consensus``,
+   :meth:`PGOTracker._share_by_majority`; sim-spiral, test + 12 extra trajectories: PGO
+   1.321 -> 0.800 m, README);
 4. LM (``iterations``), then poses and marginal covariances become the new estimate. A problem
    whose mean whitened squared residual exceeds ``divergence_cost`` is re-initialized next frame.
 
@@ -157,6 +160,7 @@ class PGOOptions(Checked):
     cost_consensus: bool = True
     majority_consensus: bool = True
     view_heading_check: bool = False
+    single_tag_heading_check: bool = True
     revote_margin: int | None = 2
     revote_frames: int = num(2, 1, integer=True)
     revote_reference: bool = False
@@ -167,7 +171,7 @@ class PGOOptions(Checked):
         for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
                      "plane_mirror_check", "view_consensus", "cost_consensus",
                      "majority_consensus", "revote_reference",
-                     "view_heading_check"):
+                     "view_heading_check", "single_tag_heading_check"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
         if self.gate_sigma is not None and not self.gate_sigma > 0:
@@ -566,14 +570,18 @@ class PGOTracker:
 
     def _check_headings(self, frame: MeasurementFrame, dt: float) -> None:
         """Map-frame views with ``heading_check`` (robot-frame views too with
-        ``view_heading_check``, :class:`~.heading.ViewHeadingCheck`): headings that disagree
+        ``view_heading_check``, :class:`~.heading.ViewHeadingCheck`, and those of single-tag
+        robots with ``single_tag_heading_check``, the default: there no range fixes a heading,
+        README "Session 11" under the baselines): headings that disagree
         with the direction the robot actually moved (:class:`~.heading.MotionHeadingCheck`: a
         fit of the estimated track to dead-reckoned odometry; > 10 deg after 0.25 m while a
         robot's heading is not yet confirmed by such a fit, > 20 deg after 0.5 m once it is)
         are turned by the mismatch, their variance reset to 0.1 rad^2 and their correlations
         dropped."""
+        views = self.opt.view_heading_check or (self.opt.single_tag_heading_check
+                                                 and self._single_tag(frame))
         for v, ref in enumerate(self.refs):
-            if not self.opt.heading_check or (ref != REF_MAP and not self.opt.view_heading_check):
+            if not self.opt.heading_check or (ref != REF_MAP and not views):
                 continue
             check = self._headings.get(v)
             if check is None:
