@@ -578,10 +578,10 @@ class PGOTracker:
         robot's heading is not yet confirmed by such a fit, > 20 deg after 0.5 m once it is)
         are turned by the mismatch, their variance reset to 0.1 rad^2 and their correlations
         dropped."""
-        views = self.opt.view_heading_check or (self.opt.single_tag_heading_check
-                                                 and self._single_tag(frame))
+        in_robot_frames = self.opt.view_heading_check or (self.opt.single_tag_heading_check
+                                                           and self._single_tag(frame))
         for v, ref in enumerate(self.refs):
-            if not self.opt.heading_check or (ref != REF_MAP and not views):
+            if not self.opt.heading_check or (ref != REF_MAP and not in_robot_frames):
                 continue
             check = self._headings.get(v)
             if check is None:
