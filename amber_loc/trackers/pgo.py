@@ -49,6 +49,12 @@ solved in ONE batched Levenberg-Marquardt call):
    single-tag robots too, ``view_heading_check`` (off) in every robot-frame view
    (:class:`~.heading.ViewHeadingCheck`; lab-los / lab-nlos, test + 12 extra trajectories:
    PGO 0.987 / 1.083 -> 0.845 / 1.011 m; with two tags, sim-spiral, mixed; README);
+   ``range_odometry`` (on) in single-tag robot-frame views whose robots all report
+   odometry: every 5 frames a window of up to ``range_odometry_frames`` frames of ranges,
+   dead-reckoned tracks and anonymous detections places each robot relative to the
+   reference (:class:`~.range_odometry.RangeOdometryCheck`; motion makes a single-tag pair's
+   relative pose observable), and a robot that fit puts more than a metre elsewhere, with
+   clearly more bearing support, is moved there (README, Table II baselines, "Session 12");
    robot-frame views of collinear-tag robots instead restart a view that left the majority
    of views from the view most others agree with (``majority_consensus``,
    :meth:`PGOTracker._share_by_majority`; sim-spiral, test + 12 extra trajectories: PGO
@@ -110,6 +116,7 @@ from .init import (
 )
 from .joint_state import ViewJointCovariance
 from .plane_mirror import AnchorMirrorCheck
+from .range_odometry import RangeOdometryCheck
 from .revote import PendingRevotes
 
 __all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread",
@@ -161,6 +168,8 @@ class PGOOptions(Checked):
     majority_consensus: bool = True
     view_heading_check: bool = False
     single_tag_heading_check: bool = True
+    range_odometry: bool = True
+    range_odometry_frames: int = num(50, 4, integer=True)
     revote_margin: int | None = 2
     revote_frames: int = num(2, 1, integer=True)
     revote_reference: bool = False
@@ -171,7 +180,7 @@ class PGOOptions(Checked):
         for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
                      "plane_mirror_check", "view_consensus", "cost_consensus",
                      "majority_consensus", "revote_reference",
-                     "view_heading_check", "single_tag_heading_check"):
+                     "view_heading_check", "single_tag_heading_check", "range_odometry"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
         if self.gate_sigma is not None and not self.gate_sigma > 0:
@@ -351,6 +360,7 @@ class PGOTracker:
         self._plane_mirrors: dict[int, AnchorMirrorCheck] = {}  # per map view, coplanar anchors
         self._joint: ViewJointCovariance | None = None  # joint_prior: per-view covariances
         self._revotes = PendingRevotes(0, 0, self.opt.revote_frames)
+        self._range_odo = RangeOdometryCheck(self.opt.range_odometry_frames, self.opt.bias)
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -453,6 +463,7 @@ class PGOTracker:
         self._check_headings(frame, dt)
         self._check_plane_mirror(frame, dt)
         self._predict(frame, dt)
+        self._check_range_odometry(frame, dt)
         self._recover_lost(frame)
         self._share_views(frame)
         self._end_warmup(frame)
@@ -618,6 +629,28 @@ class PGOTracker:
                 self.cov[v][i] = check.reflect_cov(self.cov[v][i])
             if hit.size and v in self._headings:
                 self._headings[v].restart(self.poses[v], hit)
+
+    def _check_range_odometry(self, frame: MeasurementFrame, dt: float) -> None:
+        """Single-tag robot-frame views with ``range_odometry``: robots that a window of
+        ranges, odometry and anonymous bearings places more than a metre elsewhere, with more
+        bearing support, are moved there (:class:`~.range_odometry.RangeOdometryCheck`; the
+        pose's covariance from the fit, correlations dropped, its motion-heading window
+        restarted)."""
+        lay = frame.layout
+        if not self.opt.range_odometry or lay.num_anchors or not self._single_tag(frame) \
+                or self.opt.association == "truth" or not lay.num_robots > 1:
+            return
+        if dt > self.opt.reinit_gap or dt < 0:
+            self._range_odo.reset()
+        for v, j, pose, var in self._range_odo.update(frame, dt, self.poses, self.refs,
+                                                      self.alive & (self.refs != REF_MAP)):
+            self.poses[v][j, [0, 1, 3]] = pose
+            c = np.zeros((4, 4))
+            c[[0, 1, 3], [0, 1, 3]] = var
+            c[2, 2] = self.cov[v][j, 2, 2]
+            self.cov[v][j] = c
+            if v in self._headings:
+                self._headings[v].restart(self.poses[v], np.array([j]))
 
     def _moved_view(self, v: int) -> None:
         """View ``v``'s poses were replaced as a whole (copied from another view, turned or
