@@ -460,6 +460,7 @@ class PGOTracker:
         self.t_prev = frame.time
         if dt > self.opt.reinit_gap or dt < 0:
             self.alive[:] = False
+            self._range_odo.reset()
         self._check_headings(frame, dt)
         self._check_plane_mirror(frame, dt)
         self._predict(frame, dt)
@@ -640,8 +641,6 @@ class PGOTracker:
         if not self.opt.range_odometry or lay.num_anchors or not self._single_tag(frame) \
                 or self.opt.association == "truth" or not lay.num_robots > 1:
             return
-        if dt > self.opt.reinit_gap or dt < 0:
-            self._range_odo.reset()
         for v, j, pose, var in self._range_odo.update(frame, dt, self.poses, self.refs,
                                                       self.alive & (self.refs != REF_MAP)):
             self.poses[v][j, [0, 1, 3]] = pose

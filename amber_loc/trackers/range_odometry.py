@@ -13,10 +13,10 @@ start frame :math:`(g, \psi)` unknown,
 three unknowns per robot, fitted to every range of the window: for each :math:`\psi` of a grid
 the points :math:`c(s) = a(s) - e^{i\psi} b(s)` are virtual anchors and :math:`g` their
 multilateration (linear least squares after differencing), then Gauss-Newton with Huber
-weights on :math:`(g, \psi)` from every grid start (:func:`fit_pairs`). The fit is confident
-when its robust RMS residual is small and every other basin (another :math:`g` or
-:math:`\psi`) costs much more: straight motion leaves the mirror image across the track as
-good a fit, and the ratio says so.
+weights on :math:`(g, \psi)` from every grid start (:func:`fit_pairs`). Straight motion
+leaves the mirror image across the track as good a fit, so the window's anonymous detections
+choose among the range-plausible starts (:func:`bearing_hits`), and the fit's lead in hits
+over its other basins says how sure that choice is.
 
 :class:`RangeOdometryWindow` keeps the dead-reckoned tracks and the pair ranges of the last
 ``frames`` frames; :meth:`RangeOdometryWindow.fit` gives, for a reference robot, every other
@@ -38,10 +38,6 @@ __all__ = ["RangeOdometryWindow", "PairFit", "fit_pairs"]
 
 GRID = np.linspace(-np.pi, np.pi, 36, endpoint=False)
 """Start headings :math:`\\psi` of the fit (10 deg apart)."""
-ITERATIONS = 6
-"""Huber Gauss-Newton iterations from every start."""
-STRIDE = 1
-"""Every ``STRIDE``-th frame of the window enters the fit (the newest always)."""
 CANDIDATES = 16
 """Refined starts with the least range cost that the bearings choose among."""
 
@@ -53,8 +49,9 @@ class PairFit:
     Attributes:
         g: (J,) complex start position; psi: (J,) start heading (rad).
         rms: (J,) robust RMS range residual (m) of the best fit.
-        ratio: (J,) cost of the best fit in another basin over the best cost (>= 1; inf
-            when no other basin exists).
+        ratio: (J,) with bearings, the fit's lead in bearing hits over the best other
+            plausible basin; without, the cost of the best fit in another basin over the
+            best cost (>= 1; inf when no other basin exists).
         count: (J,) ranges in the window.
         cov: (J, 3, 3) Gauss-Newton covariance of (x, y, psi) at ``sigma``.
         cost: (J,) robust range cost of the best fit; hits: (J,) its bearing hits (0
@@ -114,10 +111,14 @@ def _refine(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float, iteration
         g = g + step[..., 0] + 1j * step[..., 1]
         psi = np.angle(np.exp(1j * (psi + step[..., 2])))
     e, jac = _residuals(g, psi, a, b, rr)
+    return g, psi, _huber_cost(e, wgt, huber), jac, wgt, count
+
+
+def _huber_cost(e: np.ndarray, weight: np.ndarray, huber: float) -> np.ndarray:
+    """Mean Huber loss over the last axis of residuals ``e``, counting where ``weight`` > 0."""
     ae = np.abs(e)
-    loss = np.where(ae <= huber, 0.5 * e ** 2, huber * (ae - 0.5 * huber)) * wgt
-    cost = loss.sum(-1) / n[..., 0]  # (J, M)
-    return g, psi, cost, jac, wgt, count
+    loss = np.where(ae <= huber, 0.5 * ae ** 2, huber * (ae - 0.5 * huber)) * weight
+    return loss.sum(-1) / np.maximum((weight > 0).sum(-1), 1)
 
 
 def _pick(g: np.ndarray, psi: np.ndarray, cost: np.ndarray, score: np.ndarray | None,
@@ -164,7 +165,7 @@ def bearing_hits(g: np.ndarray, psi: np.ndarray, a: np.ndarray, ya: np.ndarray, 
 
 
 def fit_pairs(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float = 0.2,
-              sigma: float = 0.1, iterations: int | None = None, basin_m: float = 0.5,
+              sigma: float = 0.1, iterations: int = 6, basin_m: float = 0.5,
               basin_rad: float = float(np.radians(30.0)), bearings: tuple | None = None,
               keep: float = 2.0) -> PairFit:
     r"""Fit :math:`(g, \psi)` of every robot to its window of ranges (module docstring).
@@ -182,8 +183,7 @@ def fit_pairs(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float = 0.2,
     Returns:
         :class:`PairFit`; robots with fewer than 4 ranges get ``rms = inf``.
     """
-    g, psi, cost, jac, wgt, count = _refine(a, b, r, huber,
-                                            ITERATIONS if iterations is None else iterations)
+    g, psi, cost, jac, wgt, count = _refine(a, b, r, huber, iterations)
     rows = np.arange(g.shape[0])[:, None]
     top = np.argsort(cost, 1)[:, :CANDIDATES]  # the least-cost starts only
     g, psi, cost, jac = g[rows, top], psi[rows, top], cost[rows, top], jac[rows, top]
@@ -256,16 +256,15 @@ class RangeOdometryWindow:
         order: tracks in their own start frames, heading increments, horizontal ranges
         (``heights`` (V, N) per reference's view) and detection azimuths; ``ref`` and
         ``other`` (P,) name each pair's robots, ``view`` (P,) its index into ``refs``."""
-        keep = np.arange(len(self._tracks) - 1, -1, -STRIDE)[::-1]  # the newest frame kept
-        z, yaw = np.stack(self._tracks)[keep], np.stack(self._yaws)[keep]  # (W, N)
+        z, yaw = np.stack(self._tracks), np.stack(self._yaws)  # (W, N)
         n = z.shape[1]
         local = ((z - z[0]) * np.exp(-1j * yaw[0])).T  # (N, W) each in its start frame
         dyaw = (yaw - yaw[0]).T
         k = max(max(d.shape[1] for d in self._dets), 1)
-        dets = np.full((n, keep.size, k), np.nan)
-        for s, f in enumerate(keep):
-            dets[:, s, : self._dets[f].shape[1]] = self._dets[f]
-        rng = np.stack(self._ranges)[keep]  # (W, N, N)
+        dets = np.full((n, len(self._dets), k), np.nan)
+        for s, d in enumerate(self._dets):
+            dets[:, s, : d.shape[1]] = d
+        rng = np.stack(self._ranges)  # (W, N, N)
         view = np.repeat(np.arange(len(refs)), n - 1)
         ref = np.repeat(np.asarray(refs, np.int64), n - 1)
         other = np.concatenate([[j for j in range(n) if j != i] for i in refs]).astype(np.int64)
@@ -297,6 +296,15 @@ class RangeOdometryWindow:
         return {key: v[keep] for key, v in w.items()}
 
     @staticmethod
+    def _start(w: dict, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P,) start poses (g, psi) that odometry carries to ``poses`` (V, N, 3) now: the
+        inverse of :meth:`_now`."""
+        p = poses[w["view"], w["other"]]
+        pos = w["a"][:, -1] + np.exp(1j * w["ya"][:, -1]) * (p[:, 0] + 1j * p[:, 1])
+        psi = p[:, 2] + w["ya"][:, -1] - w["yb"][:, -1]
+        return pos - np.exp(1j * psi) * w["b"][:, -1], psi
+
+    @staticmethod
     def _now(w: dict, g: np.ndarray, psi: np.ndarray) -> np.ndarray:
         """(P, 3) start poses (g, psi) carried to the window's end, in the references' frames."""
         pos = g + np.exp(1j * psi) * w["b"][:, -1]
@@ -310,16 +318,10 @@ class RangeOdometryWindow:
         hypothesis that the robots are now at ``poses`` (V, N, 3: x, y, yaw) in the
         references' frames and moved as their odometry says (the start poses that odometry
         carries there)."""
-        p = poses[w["view"], w["other"]]
-        now = p[:, 0] + 1j * p[:, 1]
-        pos = w["a"][:, -1] + np.exp(1j * w["ya"][:, -1]) * now  # in the reference's start
-        psi = p[:, 2] + w["ya"][:, -1] - w["yb"][:, -1]
-        g = pos - np.exp(1j * psi) * w["b"][:, -1]
+        g, psi = RangeOdometryWindow._start(w, poses)
         ok = np.isfinite(w["r"])
         e, _ = _residuals(g[:, None], psi[:, None], w["a"], w["b"], np.where(ok, w["r"], 0.0))
-        ae = np.abs(e[:, 0])
-        loss = np.where(ae <= huber, 0.5 * ae ** 2, huber * (ae - 0.5 * huber)) * ok
-        cost = loss.sum(-1) / np.maximum(ok.sum(-1), 1)
+        cost = _huber_cost(e[:, 0], ok.astype(float), huber)
         hits = bearing_hits(g[:, None], psi[:, None], w["a"], w["ya"], w["b"], w["yb"],
                             w["det_ref"], w["det"])[:, 0]
         return cost, hits
@@ -347,7 +349,8 @@ class RangeOdometryCheck:
     """Replace robots of single-tag robot-frame views that a window of ranges, odometry and
     anonymous bearings places elsewhere (``PGOOptions.range_odometry``).
 
-    Every :data:`RO_EVERY` frames once the window holds ``frames`` frames, for each view and
+    Every :data:`RO_EVERY` frames once the window holds :data:`RO_MIN_FRAMES` frames (every
+    :data:`RO_EVERY_LATE` after :data:`RO_EARLY_FRAMES`), for each view and
     every other robot: the window's fit (:meth:`RangeOdometryWindow.fit`) replaces the view's
     estimate when the two lie more than :data:`RO_JUMP` m apart, the fit explains the window's
     ranges at least as well (robust cost) as the estimate carried back along the odometry, it
@@ -386,18 +389,18 @@ class RangeOdometryCheck:
         mine = poses[views][..., [0, 1, 3]]
         w_all = self.window.pairs(refs, poses[views][..., 2])
         c_cost, c_hits = self.window.score(w_all, mine)
-        hits, lead = RO_HITS / STRIDE, RO_LEAD / STRIDE  # per frame of the full window
         # a fit's hits cannot exceed the frames in which the two robots detect anything
         most = (np.isfinite(w_all["det_ref"]).any(-1).sum(-1)
                 + np.isfinite(w_all["det"]).any(-1).sum(-1))
-        need = np.flatnonzero(c_hits + hits <= most)
+        need = np.flatnonzero(c_hits + RO_HITS <= most)
         if not need.size:
             return []
         fit_pose, fit, w = self.window.fit(refs, pairs=self.window.subset(w_all, need))
         gap = np.linalg.norm(fit_pose[w["view"], w["other"], :2]
                              - mine[w["view"], w["other"], :2], axis=1)
         take = ((gap > RO_JUMP) & (fit.cost <= c_cost[need] + 1e-3)
-                & (fit.hits >= c_hits[need] + hits) & (fit.ratio >= lead) & np.isfinite(fit.rms))
+                & (fit.hits >= c_hits[need] + RO_HITS) & (fit.ratio >= RO_LEAD)
+                & np.isfinite(fit.rms))
         out = []
         for q in np.flatnonzero(take):
             var = np.maximum(np.diag(fit.cov[q]), [RO_SIGMA[0] ** 2] * 2 + [RO_SIGMA[1] ** 2])
