@@ -33,12 +33,20 @@ class SensorLayout:
         tag_offsets: (T, 3) tag antenna offsets in the body frame (the same for every robot).
         sensor_owner: (A + N*T,) int, robot index owning the sensor, -1 for anchors.
         sensor_slot: (A + N*T,) int, anchor index or tag index on its robot.
+        camera_fov_deg: horizontal field of view of every robot's camera (degrees, centred on
+            the body x-axis), or None where unknown (recordings; no camera).
+        camera_range: the camera's detection range in m, or None where unknown.
+
+    The camera fields are calibration a tracker may use: a robot inside the field of view
+    and range that is not detected is evidence too (occlusion and misses aside).
     """
 
     num_robots: int
     tags_per_robot: int
     anchor_positions: np.ndarray
     tag_offsets: np.ndarray
+    camera_fov_deg: float | None = None
+    camera_range: float | None = None
 
     @property
     def num_anchors(self) -> int:

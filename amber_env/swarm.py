@@ -72,7 +72,10 @@ class SwarmEnv(ParallelEnv):
         self.agents: list[str] = []
         self.world = World(cfg)
         offsets = np.array(cfg.robot.tag_offsets, float)
-        self.layout = SensorLayout(n, offsets.shape[0], anchor_positions(cfg), offsets)
+        cam = cfg.camera
+        self.layout = SensorLayout(n, offsets.shape[0], anchor_positions(cfg), offsets,
+                                   cam.fov_h_deg if cam.enabled else None,
+                                   cam.max_range if cam.enabled else None)
         self.uwb = UWBSensor(cfg.uwb, self.layout, cfg.world.dt)
         self.camera = CameraSensor(cfg.camera, n, cfg.robot.radius, cfg.world.dt)
         self.odometry = OdometrySensor(cfg.odometry, n)

@@ -55,7 +55,9 @@ Seeding
 
 Version history
     * v0: initial release. Added since, defaults unchanged (same episodes under a seed):
-      ``task.feasible_turns`` (formation leader turns bounded by the farthest slot's speed).
+      ``task.feasible_turns`` (formation leader turns bounded by the farthest slot's speed);
+      ``SensorLayout.camera_fov_deg`` / ``camera_range`` (the camera's calibration in every
+      ``MeasurementFrame``, None without a camera).
 """
 
 from __future__ import annotations

@@ -67,9 +67,12 @@ def _converged(seq, steps=13, **opts):
 
 @pytest.mark.parametrize("consensus", [True, False])
 def test_consensus_brings_every_view_to_the_right_configuration(lab_seq, consensus):
-    """Measured on this record: without the consensus four of the five views start in a wrong
-    rotation / set of headings and are still there 20 frames later; with it all are right."""
-    t = PGOTracker(PGOOptions(view_consensus=consensus, revote_margin=None))
+    """Measured on this record: with the hard-count orientation (``soft_orientation=False``)
+    and without the consensus four of the five views start in a wrong rotation / set of
+    headings and are still there 20 frames later; with it all are right. (The soft
+    orientation's starts: test_view_rotation.py.)"""
+    t = PGOTracker(PGOOptions(view_consensus=consensus, revote_margin=None,
+                              soft_orientation=False))
     for k in range(20):
         t.update(lab_seq.frame(k))
     worst = max(_view_error(t, lab_seq, 19, v) for v in range(5))

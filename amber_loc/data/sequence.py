@@ -7,7 +7,9 @@ reads the simulator. Files are ``.npz`` written atomically (temporary file, then
 
 Array keys (shapes; N robots, T_ tags per robot, A anchors, M range slots, K detection slots):
 
-* layout: ``anchor_positions`` (A, 3), ``tag_offsets`` (T_, 3)
+* layout: ``anchor_positions`` (A, 3), ``tag_offsets`` (T_, 3); optional ``camera`` (2,): the
+  camera's field of view (deg) and range (m), NaN where unknown (older files: taken from
+  ``meta["env_config"]`` when recorded there)
 * frames: ``step`` (T,), ``time`` (T,), ``range_tx`` / ``range_rx`` (M,), ``range_value`` /
   ``range_valid`` (T, M), ``bearing_vectors`` (T, N, K, 3), ``bearing_valid`` (T, N, K),
   ``bearing_measured`` (T, N), ``odom_velocity`` (T, N, 3), ``odom_yaw_rate`` (T, N),
@@ -64,7 +66,19 @@ class Sequence:
         self._check()
         a = self.arrays
         self.layout = SensorLayout(int(a["gt_position"].shape[1]), int(a["tag_offsets"].shape[0]),
-                                   a["anchor_positions"], a["tag_offsets"])
+                                   a["anchor_positions"], a["tag_offsets"], *self._camera())
+
+    def _camera(self) -> tuple[float | None, float | None]:
+        """(field of view in deg, range in m) of the robots' camera, from the ``camera``
+        array or else ``meta["env_config"]``; None where not recorded (real recordings)."""
+        if "camera" in self.arrays:
+            fov, rng = (float(x) for x in self.arrays["camera"])
+            return (fov if np.isfinite(fov) else None), (rng if np.isfinite(rng) else None)
+        env = self.meta.get("env_config")
+        cam = env.get("camera") if isinstance(env, dict) else None
+        if not isinstance(cam, dict) or not cam.get("enabled", False):
+            return None, None
+        return float(cam["fov_h_deg"]), float(cam["max_range"])
 
     # ---- construction ------------------------------------------------------------------
     @staticmethod
@@ -83,6 +97,8 @@ class Sequence:
             "time": np.array([f.time for f in frames], float),
             "range_tx": np.asarray(frames[0].ranges.tx, np.int64),
             "range_rx": np.asarray(frames[0].ranges.rx, np.int64),
+            "camera": np.array([np.nan if x is None else x
+                                for x in (lay.camera_fov_deg, lay.camera_range)], float),
         }
         for key, (part, attr) in FRAME_KEYS.items():
             arrays[key] = np.stack([getattr(getattr(f, part), attr) for f in frames])
@@ -163,6 +179,8 @@ class Sequence:
                   "odom_velocity": (t, n, 3), "odom_yaw_rate": (t, n), "odom_valid": (t, n),
                   "gt_position": (t, n, 3), "gt_yaw": (t, n), "gt_tag_positions": (t, n, tags, 3),
                   "gt_range_true": (t, m), "gt_bearing_robot": (t, n, k), "gt_visible": (t, n, n)}
+        if "camera" in a:
+            expect["camera"] = (2,)
         for key, shape in expect.items():
             if a[key].shape != shape:
                 raise ValueError(f"Sequence '{self.name}': array {key} has shape {a[key].shape}, "

@@ -19,6 +19,7 @@ from amber_env.measurements import MeasurementFrame
 
 from ..problem import REF_MAP, to_reference
 from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
+from .view_rotation import plateau_middle, rotation_score
 
 __all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "propagate_joint",
            "pair_ranges", "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts",
@@ -76,8 +77,10 @@ def _fill_shortest_paths(d: np.ndarray) -> np.ndarray:
     return np.where(finite, d, d[finite].max() if finite.any() else 1.0)
 
 
-def init_relative_poses(frame: MeasurementFrame, ref: int) -> np.ndarray:
-    """(N, 4) poses in robot ``ref``'s frame (ref at the origin; yaws 0) from MDS + bearings."""
+def init_relative_poses(frame: MeasurementFrame, ref: int, soft: bool = True) -> np.ndarray:
+    """(N, 4) poses in robot ``ref``'s frame (ref at the origin; yaws 0) from MDS + bearings
+    (``soft``: a single-tag reference's orientation by :func:`~.view_rotation.rotation_score`,
+    else by the count of explained detections)."""
     n = frame.layout.num_robots
     d = _fill_shortest_paths(pair_ranges(frame))
     j = np.eye(n) - 1.0 / n
@@ -87,17 +90,23 @@ def init_relative_poses(frame: MeasurementFrame, ref: int) -> np.ndarray:
     xy = v[:, top] * np.sqrt(np.maximum(w[top], 0.0))
     xy -= xy[ref]
     poses = np.column_stack([xy, np.zeros(n), np.zeros(n)])
-    return _yaws_from_ref_tags(_orient_about_ref(poses, frame, ref), frame, ref)
+    return _yaws_from_ref_tags(_orient_about_ref(poses, frame, ref, soft=soft), frame, ref)
 
 
 _ANGLES = np.linspace(-np.pi, np.pi, 120, endpoint=False)
 
 
 def _orient_about_ref(poses: np.ndarray, frame: MeasurementFrame, ref: int,
-                      cos_match: float = 0.98) -> np.ndarray:
+                      cos_match: float = 0.98, soft: bool = True) -> np.ndarray:
     """The rotation/reflection about the reference (MDS leaves it free) that explains most of
     the reference's own detections, ties broken by the fit of the ranges to the reference's
-    tags (which see directions only weakly, through the tag baseline)."""
+    tags (which see directions only weakly, through the tag baseline). A single-tag
+    reference with ``soft`` scores candidates by :func:`~.view_rotation.rotation_score`
+    instead (soft count, negative information from the camera's field of view), ties to the
+    middle of the best plateau."""
+    cost = _ref_tag_cost(poses, frame, ref)
+    if soft and not cost.any():
+        return _orient_single_tag(poses, frame, ref)
     score = np.zeros((2, _ANGLES.size))
     b = frame.bearings
     vec = b.vectors[ref][b.valid[ref]]
@@ -108,11 +117,19 @@ def _orient_about_ref(poses: np.ndarray, frame: MeasurementFrame, ref: int,
         pred = np.array([1.0, -1.0])[:, None, None] * az + _ANGLES[None, :, None]
         err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
         score = (np.abs(err).min(-1) <= tol).sum(-1).astype(float)
-    cost = _ref_tag_cost(poses, frame, ref)
     if not score.any() and not cost.any():
         return poses  # nothing tells directions apart: keep the MDS orientation
     key = -score * (1.0 + cost.max()) + cost
     f, k = np.unravel_index(int(key.argmin()), key.shape)
+    return _transform_about_ref(poses, float(_ANGLES[k]), bool(f == 1), ref)
+
+
+def _orient_single_tag(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:
+    score = rotation_score(poses, frame, ref, _ANGLES)
+    if np.ptp(score) < 1e-9:
+        return poses  # nothing tells directions apart: keep the MDS orientation
+    f = int(np.unravel_index(int(score.argmax()), score.shape)[0])
+    k = plateau_middle(score[f] >= score[f].max() - 1e-9)
     return _transform_about_ref(poses, float(_ANGLES[k]), bool(f == 1), ref)
 
 

@@ -55,6 +55,10 @@ solved in ONE batched Levenberg-Marquardt call):
    reference (:class:`~.range_odometry.RangeOdometryCheck`; motion makes a single-tag pair's
    relative pose observable), and a robot that fit puts more than a metre elsewhere, with
    clearly more bearing support, is moved there (README, Table II baselines, "Session 12");
+   ``soft_orientation`` (on): a single-tag view starts from the rotation/reflection of its
+   initial layout that :func:`~.view_rotation.rotation_score` prefers (soft count of the
+   reference's explained detections, less the robots it puts in view undetected) instead of
+   the hard count of explained detections (README, Table II baselines, "Session 13");
    robot-frame views of collinear-tag robots instead restart a view that left the majority
    of views from the view most others agree with (``majority_consensus``,
    :meth:`PGOTracker._share_by_majority`; sim-spiral, test + 12 extra trajectories: PGO
@@ -170,6 +174,7 @@ class PGOOptions(Checked):
     single_tag_heading_check: bool = True
     range_odometry: bool = True
     range_odometry_frames: int = num(50, 4, integer=True)
+    soft_orientation: bool = True
     revote_margin: int | None = 2
     revote_frames: int = num(2, 1, integer=True)
     revote_reference: bool = False
@@ -180,7 +185,8 @@ class PGOOptions(Checked):
         for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
                      "plane_mirror_check", "view_consensus", "cost_consensus",
                      "majority_consensus", "revote_reference",
-                     "view_heading_check", "single_tag_heading_check", "range_odometry"):
+                     "view_heading_check", "single_tag_heading_check", "range_odometry",
+                     "soft_orientation"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
         if self.gate_sigma is not None and not self.gate_sigma > 0:
@@ -846,7 +852,8 @@ class PGOTracker:
             poses, found = init_map_poses(frame, self._rng)
             sig = np.where(found, s_pos, 10.0)
         else:
-            poses, sig = init_relative_poses(frame, ref), np.full(frame.layout.num_robots, s_pos)
+            poses = init_relative_poses(frame, ref, soft=self.opt.soft_orientation)
+            sig = np.full(frame.layout.num_robots, s_pos)
         self.poses[v] = poses
         self.cov[v] = np.zeros_like(self.cov[v])
         self.cov[v][:, [0, 1, 2], [0, 1, 2]] = (sig ** 2)[:, None]
