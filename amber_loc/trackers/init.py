@@ -19,7 +19,13 @@ from amber_env.measurements import MeasurementFrame
 
 from ..problem import REF_MAP, to_reference
 from .ekf import anchor_ranges_of, anchors_coplanar, locate_robot
-from .view_rotation import plateau_middle, rotation_score
+from .view_rotation import (
+    azimuth_residuals,
+    candidate_azimuths,
+    detection_azimuths,
+    plateau_middle,
+    rotation_score,
+)
 
 __all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "propagate_joint",
            "pair_ranges", "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts",
@@ -100,23 +106,15 @@ def _orient_about_ref(poses: np.ndarray, frame: MeasurementFrame, ref: int,
                       cos_match: float = 0.98, soft: bool = True) -> np.ndarray:
     """The rotation/reflection about the reference (MDS leaves it free) that explains most of
     the reference's own detections, ties broken by the fit of the ranges to the reference's
-    tags (which see directions only weakly, through the tag baseline). A single-tag
-    reference with ``soft`` scores candidates by :func:`~.view_rotation.rotation_score`
-    instead (soft count, negative information from the camera's field of view), ties to the
-    middle of the best plateau."""
+    tags (which see directions only weakly, through the tag baseline). A reference whose tag
+    ranges say nothing of directions (one tag) with ``soft`` scores candidates by
+    :func:`~.view_rotation.rotation_score` instead (soft count, negative information from
+    the camera's field of view), ties to the middle of the best plateau."""
     cost = _ref_tag_cost(poses, frame, ref)
     if soft and not cost.any():
         return _orient_single_tag(poses, frame, ref)
-    score = np.zeros((2, _ANGLES.size))
-    b = frame.bearings
-    vec = b.vectors[ref][b.valid[ref]]
-    if vec.shape[0]:
-        tol = float(np.arccos(cos_match))
-        det = np.arctan2(vec[:, 1], vec[:, 0])
-        az = np.arctan2(*np.delete(poses, ref, axis=0)[:, [1, 0]].T)
-        pred = np.array([1.0, -1.0])[:, None, None] * az + _ANGLES[None, :, None]
-        err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
-        score = (np.abs(err).min(-1) <= tol).sum(-1).astype(float)
+    err = ref_azimuth_errors(poses, frame, ref, _ANGLES, (1.0, -1.0))  # (2, A, D)
+    score = (err <= float(np.arccos(cos_match))).sum(-1).astype(float)
     if not score.any() and not cost.any():
         return poses  # nothing tells directions apart: keep the MDS orientation
     key = -score * (1.0 + cost.max()) + cost
@@ -217,16 +215,12 @@ def ref_azimuth_errors(poses: np.ndarray, frame: MeasurementFrame, ref: int,
     and rotation ``turns`` (rad) of robot-frame view ``ref`` about its origin, the azimuth
     error (rad) of each of the reference's own D detections to the nearest other robot of
     ``poses`` (N, 4). D is 0 without detections or other robots."""
-    b = frame.bearings
-    det = np.arctan2(b.vectors[ref, :, 1], b.vectors[ref, :, 0])[b.valid[ref]]  # (D,)
+    det = detection_azimuths(frame, ref)  # (D,)
     d = np.delete(poses[:, :2], ref, axis=0)
     if d.shape[0] == 0 or det.size == 0:
         return np.zeros((len(flips), len(turns), 0))
-    az = np.arctan2(d[:, 1], d[:, 0])  # (N-1,)
-    pred = np.asarray(flips)[:, None, None] * az[None, None, :] \
-        + np.asarray(turns)[None, :, None]  # (F, T, N-1)
-    err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
-    return np.abs(err).min(-1)
+    pred = candidate_azimuths(d, np.asarray(turns), flips)  # (F, T, N-1)
+    return np.abs(azimuth_residuals(det, pred)).min(-1)
 
 
 def resolve_rotation(poses: np.ndarray, frame: MeasurementFrame, ref: int,

@@ -36,7 +36,8 @@ import numpy as np
 
 from amber_env.measurements import MeasurementFrame
 
-__all__ = ["rotation_score", "plateau_middle", "SIGMA", "MISS_WEIGHT"]
+__all__ = ["rotation_score", "plateau_middle", "detection_azimuths", "candidate_azimuths",
+           "azimuth_residuals", "SIGMA", "MISS_WEIGHT"]
 
 SIGMA = np.radians(5.0)  # azimuth spread of the frame-0 layout's robots (rad), at least
 POS_SIGMA = 0.3  # ... or wider: the layout's position error (m) seen from the reference
@@ -51,31 +52,49 @@ def rotation_score(poses: np.ndarray, frame: MeasurementFrame, ref: int,
     about the reference of ``poses`` (N, 4), in robot ``ref``'s frame; zeros without other
     robots, or without detections and camera calibration."""
     others = np.delete(poses[:, :2], ref, axis=0)  # (R, 2)
-    az = np.arctan2(others[:, 1], others[:, 0])
-    pred = np.array([1.0, -1.0])[:, None, None] * az + angles[None, :, None]  # (2, A, R)
-    pred = np.angle(np.exp(1j * pred))
-    b = frame.bearings
-    det = np.arctan2(b.vectors[ref, :, 1], b.vectors[ref, :, 0])[b.valid[ref]]  # (D,)
+    dist = np.hypot(others[:, 0], others[:, 1])
+    pred = candidate_azimuths(others, angles, (1.0, -1.0))  # (2, A, R)
+    det = detection_azimuths(frame, ref)
     score, seen = np.zeros(pred.shape[:2]), np.zeros(pred.shape)
     if det.size and others.size:
-        err = np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
-        sig = np.maximum(SIGMA, np.arctan2(POS_SIGMA, np.hypot(others[:, 0], others[:, 1])))
-        lik = np.exp(-0.5 * (err / sig) ** 2)  # (2, A, D, R)
+        sig = np.maximum(SIGMA, np.arctan2(POS_SIGMA, dist))
+        lik = np.exp(-0.5 * (azimuth_residuals(det, pred) / sig) ** 2)  # (2, A, D, R)
         score, seen = lik.max(-1).sum(-1), lik.max(-2)
-    return score - MISS_WEIGHT * (_in_view(frame, ref, others, pred) * (1.0 - seen)).sum(-1)
+    missed = _in_view(frame, ref, dist, np.angle(np.exp(1j * pred))) * (1.0 - seen)
+    return score - MISS_WEIGHT * missed.sum(-1)
 
 
-def _in_view(frame: MeasurementFrame, ref: int, others: np.ndarray,
+def detection_azimuths(frame: MeasurementFrame, ref: int) -> np.ndarray:
+    """(D,) azimuths (rad) of robot ``ref``'s valid detections in its body frame."""
+    b = frame.bearings
+    return np.arctan2(b.vectors[ref, :, 1], b.vectors[ref, :, 0])[b.valid[ref]]
+
+
+def candidate_azimuths(others: np.ndarray, angles: np.ndarray,
+                       flips: tuple[float, ...]) -> np.ndarray:
+    """(F, A, R) azimuth (rad, unwrapped) of each point ``others`` (R, 2) of a robot-frame view
+    once reflected by ``flips`` (1: none, -1: about the x-axis), then turned by ``angles``."""
+    az = np.arctan2(others[:, 1], others[:, 0])
+    return np.asarray(flips)[:, None, None] * az[None, None, :] + angles[None, :, None]
+
+
+def azimuth_residuals(det: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """(F, A, D, R) wrapped error of each detection ``det`` (D,) to each predicted azimuth
+    ``pred`` (F, A, R)."""
+    return np.angle(np.exp(1j * (det[None, None, :, None] - pred[:, :, None, :])))
+
+
+def _in_view(frame: MeasurementFrame, ref: int, dist: np.ndarray,
              pred: np.ndarray) -> np.ndarray:
-    """(2, A, R) bool: robot r lies well inside the reference camera's view and range under
-    the candidate (all False where the camera is unknown or took no frame)."""
+    """(2, A, R) bool: robot r, ``dist`` (R,) m away at wrapped azimuth ``pred`` (2, A, R),
+    lies well inside the reference camera's view and range (all False where the camera is
+    unknown or took no frame)."""
     lay = frame.layout
     if lay.camera_fov_deg is None or lay.camera_range is None \
             or not frame.bearings.measured[ref]:
         return np.zeros(pred.shape, bool)
     half = np.radians(lay.camera_fov_deg) / 2.0 - FOV_MARGIN
-    near = np.hypot(others[:, 0], others[:, 1]) < lay.camera_range - RANGE_MARGIN
-    return (np.abs(pred) < half) & near[None, None, :]
+    return (np.abs(pred) < half) & (dist < lay.camera_range - RANGE_MARGIN)[None, None, :]
 
 
 def plateau_middle(best: np.ndarray) -> int:
