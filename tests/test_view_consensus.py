@@ -93,8 +93,10 @@ def test_explained_counts_equal_the_current_counts_of_yaw_vote(lab_seq):
 def test_a_confident_wrong_heading_is_re_voted(lab_seq, margin):
     """A robot's heading turned by 100 degrees with a tight variance: only the re-vote turns
     it back (its detections no longer match anything, so the solve never sees them), once the
-    same turn is proposed in a second frame (``revote_frames=2``, test_revote.py)."""
-    t = _converged(lab_seq, revote_margin=margin, view_consensus=True)
+    same turn is proposed in a second frame (``revote_frames=2``, test_revote.py). The ranges'
+    labels (``range_association``, on by default) can also mend it; they are off here, to
+    test the re-vote alone."""
+    t = _converged(lab_seq, revote_margin=margin, view_consensus=True, range_association=False)
     t.opt = replace(t.opt, view_consensus=False)  # the re-vote alone
     v = 0
     assert _view_error(t, lab_seq, 12, v) < 0.3
@@ -272,3 +274,24 @@ def test_majority_consensus_needs_a_majority_and_ring_views(ring_seq, lab_seq):
     single._share_by_majority = lambda: calls.append(1)
     single._share_views(lab_seq.frame(12))
     assert calls == []  # single-tag layouts keep their own rules
+
+
+def test_the_ranges_labels_mend_a_confident_wrong_heading(lab_seq):
+    """The same wrong heading without any re-vote: the range-consistent labels of its
+    detections (``range_association``), which ignore the estimate, bring it back within
+    eight frames; without them it stays wrong."""
+    errs = []
+    for ranges in (True, False):
+        t = _converged(lab_seq, revote_margin=None, view_consensus=True,
+                       range_association=ranges)
+        t.opt = replace(t.opt, view_consensus=False)
+        ref = int(t.refs[0])
+        seen = lab_seq.frame(13).bearings.valid.sum(1)
+        j = next(i for i in range(5) if i != ref and seen[i] >= 2)
+        t.poses[0][j, 3] += np.radians(100.0)
+        t.cov[0][j, 3, 3] = 1e-4
+        for k in range(13, 21):
+            t.update(lab_seq.frame(k))
+        rel = to_reference(_world(lab_seq, 20), _world(lab_seq, 20)[ref])
+        errs.append(np.degrees(abs(np.angle(np.exp(1j * (t.poses[0][j, 3] - rel[j, 3]))))))
+    assert errs[0] < 10.0 < 45.0 < errs[1], errs

@@ -88,7 +88,8 @@ def evaluate_matcher(matcher, sequences: Seq[Sequence], noise: PriorNoise = BENC
 
 
 TIGHT_NOISE = PriorNoise(0.02, float(np.radians(0.2)), 0.9)  # authors' training prior yaw
-TIGHT_METHODS = ("handcraft@0.9", "handcraft@0.99", "gnn-win1", "tgnn-compact-win3")
+TIGHT_METHODS = ("handcraft@0.9", "handcraft@0.99", "likelihood", "gnn-win1",
+                 "tgnn-compact-win3")
 
 
 def run_tight_prior(robots: Seq[int] = (8, 16), frames: int = 150, checkpoint: str | None = None,
@@ -129,7 +130,7 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
         sinkhorn_iters = (3, 10, 100)
     ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
     net = MatchingNetwork.from_checkpoint(ckpt) if any(
-        not m.startswith(("handcraft", "truth")) for m in methods) else None
+        not m.startswith(("handcraft", "truth", "likelihood")) for m in methods) else None
     data = bench_sequences(robots, frames, seeds=seeds, mrclam_s=mrclam_s)
     results = []
     for (dataset, n), seqs in data.items():

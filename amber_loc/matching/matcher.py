@@ -10,10 +10,11 @@ match probability (network), the cosine (handcraft) or 1 (truth) of each assigne
 0 elsewhere.
 
 Methods (:data:`METHODS`, :func:`make_matcher`): ``truth``, ``handcraft@<cos>`` (e.g. 0.9,
-0.99), ``gnn-win1`` (window 1, split), ``tgnn-{split,seq,compact}-win{3,5}``. All network
-methods share one trained network (:data:`DEFAULT_CHECKPOINT`); the window and strategy are
-inference-time choices of the same weights (trained with all of them, see
-:mod:`amber_loc.matching.train`).
+0.99), ``likelihood`` (:class:`~amber_loc.matching.likelihood.LikelihoodMatcher`: Hungarian
+assignment of bearing log-likelihood ratios with field of view and occlusion), ``gnn-win1``
+(window 1, split), ``tgnn-{split,seq,compact}-win{3,5}``. All network methods share one
+trained network (:data:`DEFAULT_CHECKPOINT`); the window and strategy are inference-time
+choices of the same weights (trained with all of them, see :mod:`amber_loc.matching.train`).
 """
 
 from __future__ import annotations
@@ -36,9 +37,9 @@ __all__ = ["METHODS", "DEFAULT_CHECKPOINT", "Matcher", "HandcraftMatcher", "Trut
            "NetworkMatcher", "make_matcher", "parse_method", "INFERENCE_SINKHORN_ITERS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "matching.pt"
-METHODS = ("truth", "handcraft@0.9", "handcraft@0.99", "gnn-win1", "tgnn-split-win3",
-           "tgnn-split-win5", "tgnn-seq-win3", "tgnn-seq-win5", "tgnn-compact-win3",
-           "tgnn-compact-win5")
+METHODS = ("truth", "handcraft@0.9", "handcraft@0.99", "likelihood", "gnn-win1",
+           "tgnn-split-win3", "tgnn-split-win5", "tgnn-seq-win3", "tgnn-seq-win5",
+           "tgnn-compact-win3", "tgnn-compact-win5")
 _STRATEGY = {"split": "split", "seq": "sequential", "compact": "compact"}
 
 
@@ -187,8 +188,8 @@ class NetworkMatcher(Matcher):
 def parse_method(method: str) -> tuple[str, dict]:
     """'handcraft@0.99' -> ('handcraft', {cos}); 'tgnn-compact-win3' -> ('network', {strategy,
     window}); 'gnn-win1'; 'truth'. ValueError lists the allowed methods."""
-    if method == "truth":
-        return "truth", {}
+    if method in ("truth", "likelihood"):
+        return method, {}
     m = re.fullmatch(r"handcraft@([0-9.]+)", method)
     if m:
         return "handcraft", {"cos_threshold": float(m.group(1))}
@@ -198,7 +199,7 @@ def parse_method(method: str) -> tuple[str, dict]:
     if m:
         return "network", {"strategy": _STRATEGY[m.group(1)], "window": int(m.group(2))}
     raise ValueError(f"method={method!r} is not allowed; allowed: {list(METHODS)} "
-                     f"(handcraft@<cos>, tgnn-<split|seq|compact>-win<1..5>)")
+                     f"(handcraft@<cos>, likelihood, tgnn-<split|seq|compact>-win<1..5>)")
 
 
 INFERENCE_SINKHORN_ITERS = 30
@@ -218,6 +219,9 @@ def make_matcher(method: str, checkpoint: str | os.PathLike | None = None,
         return TruthMatcher()
     if kind == "handcraft":
         return HandcraftMatcher(**opts)
+    if kind == "likelihood":
+        from .likelihood import LikelihoodMatcher
+        return LikelihoodMatcher()
     if net is None:
         path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
         if not path.is_file():

@@ -12,7 +12,12 @@ solved in ONE batched Levenberg-Marquardt call):
    tunnel-fly PGO 1.277 -> 1.162 m, the other scenes and recordings unchanged);
 2. association of the anonymous bearings: ``nearest`` (each detection to the robot whose
    predicted bearing is closest in cosine, mutual best, above ``cos_threshold``: the paper's
-   "handcraft" matcher), ``truth`` (upper bound, reads the ground truth) or ``none``;
+   "handcraft" matcher), ``truth`` (upper bound, reads the ground truth), ``none``, or any
+   matcher id of :mod:`amber_loc.matching` (``likelihood``, the network's); with
+   ``range_association`` (on) in robot-frame views the labels that single-tag robots' ranges
+   decide without any estimate override those
+   (:func:`~amber_loc.matching.ranges.associate_by_ranges`; three samples of 12-13 300-frame
+   lab trajectories: PGO lower on all six, AnyAmber on three of four; README, "Session 14");
 3. the unified problem (:func:`~amber_loc.problem.build_problem`) turned into factors: a pose
    prior per base robot, a robust (Huber) range factor per range, a bearing factor per associated
    detection; the reference robot is an extra pose held fixed at the identity;
@@ -175,6 +180,7 @@ class PGOOptions(Checked):
     range_odometry: bool = True
     range_odometry_frames: int = num(50, 4, integer=True)
     soft_orientation: bool = True
+    range_association: bool = True
     revote_margin: int | None = 2
     revote_frames: int = num(2, 1, integer=True)
     revote_reference: bool = False
@@ -186,7 +192,7 @@ class PGOOptions(Checked):
                      "plane_mirror_check", "view_consensus", "cost_consensus",
                      "majority_consensus", "revote_reference",
                      "view_heading_check", "single_tag_heading_check", "range_odometry",
-                     "soft_orientation"):
+                     "soft_orientation", "range_association"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
         if self.gate_sigma is not None and not self.gate_sigma > 0:
@@ -367,6 +373,7 @@ class PGOTracker:
         self._joint: ViewJointCovariance | None = None  # joint_prior: per-view covariances
         self._revotes = PendingRevotes(0, 0, self.opt.revote_frames)
         self._range_odo = RangeOdometryCheck(self.opt.range_odometry_frames, self.opt.bias)
+        self._ranged: tuple[MeasurementFrame, np.ndarray] | None = None
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -876,8 +883,22 @@ class PGOTracker:
                 raise ValueError("association='truth' needs truth=GroundTruth in update()")
             return truth.bearing_robot
         if mode == "nearest":
-            return associate_nearest(frame, self.poses[v], self.opt.cos_threshold)
-        return self._matcher(v).associate(frame, self.poses[v], self.cov[v], truth=truth)
+            out = associate_nearest(frame, self.poses[v], self.opt.cos_threshold)
+        else:
+            out = self._matcher(v).associate(frame, self.poses[v], self.cov[v], truth=truth)
+        if not self.opt.range_association or self.refs[v] == REF_MAP:
+            return out
+        return self._with_ranges(frame, out)
+
+    def _with_ranges(self, frame: MeasurementFrame, out: np.ndarray) -> np.ndarray:
+        """``range_association``, robot-frame views: the labels the ranges decide override the
+        prior-based ones (:func:`~amber_loc.matching.ranges.associate_by_ranges`, computed once
+        a frame; every view gets the same, as they depend on no estimate; a no-op unless the
+        robots carry one tag each)."""
+        from ..matching.ranges import associate_by_ranges, merge_associations
+        if self._ranged is None or self._ranged[0] is not frame:
+            self._ranged = (frame, associate_by_ranges(frame, self.opt.bias))
+        return merge_associations(out, self._ranged[1])
 
     def _matcher(self, v: int):
         """View ``v``'s matcher (each view matches with its own prior and keeps its own

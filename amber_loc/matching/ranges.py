@@ -1,0 +1,170 @@
+"""Range-consistent bearing association: which detection is which robot, from this frame's
+measurements alone (no prior).
+
+A detection ``d`` of observer ``i`` that shows robot ``j`` puts ``j`` at ``p_j = r_ij u_d`` in
+``i``'s body frame (``u_d`` the detection's horizontal direction, ``r_ij`` the measured UWB
+range less the calibrated bias). Two such placements must agree with the measured range
+between the two robots they place: ``e_jm = |p_j - p_m| - r_jm``. An assignment of ``i``'s
+detections to robots (or clutter) scores
+
+.. math::  S = \\sum_{\\text{matched pairs } (j, m),\\ r_{jm} \\text{ measured}}
+               \\max(G - e_{jm}^2 / 2\\sigma^2, -G),
+    \\qquad G = \\log(L / (\\sigma\\sqrt{2\\pi}))
+
+(log-likelihood ratio of a Gaussian pair error against a uniform one over ``L`` m, bounded
+below so one NLOS range cannot veto a hypothesis), and the best assignment is found by
+enumeration. A detection keeps its robot only when every assignment that gives it another
+label (another robot or clutter) scores at least ``margin`` less: a lone detection, or one
+whose pairs are ambiguous, stays unmatched (-1). Two detections alone always abstain: the
+swap of their robots gives the same pair distance (``|r_j u - r_m w|`` is symmetric in
+``r_j, r_m``); from three on, the other pairs break the tie. With ``planar`` (ground robots,
+cameras at one height) detections more than ``max_elevation_deg`` off the horizon are
+clutter.
+
+The cost does not depend on a pose estimate, so it is right or abstains however wrong the
+tracker's state is: what a tracker needs in the frames after an initialization, when a wrong
+rotation of its first layout turns a prior-based association against it. Single-tag robots
+only (:func:`range_matrix`); observers with more than ``max_detections`` candidate
+detections or candidate robots are left unmatched (the enumeration grows as ``(R+1)^D``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from amber_env.checked import Checked, num
+from amber_env.measurements import MeasurementFrame
+
+__all__ = ["RangeAssociation", "range_matrix", "associate_by_ranges", "merge_associations"]
+
+
+@dataclass(frozen=True)
+class RangeAssociation(Checked):
+    """Settings of :func:`associate_by_ranges` (validated; ValueError names the field):
+    pair-error ``sigma`` (m), the ``spread`` (m) of a wrong pair's error, the score
+    ``margin`` a label needs over every other, ``planar`` / ``max_elevation_deg`` (the horizon
+    test), and the largest ``max_detections`` / ``max_robots`` one observer enumerates."""
+
+    sigma: float = num(0.3, 0.0, 10.0, lo_open=True)
+    spread: float = num(10.0, 0.0, lo_open=True, finite=True)
+    margin: float = num(2.0, 0.0, finite=True)
+    planar: bool = True
+    max_elevation_deg: float = num(2.0, 0.0, 90.0)
+    max_detections: int = num(6, 1, 10, integer=True)
+    max_robots: int = num(7, 1, 10, integer=True)
+
+    def _check(self) -> None:
+        if not isinstance(self.planar, bool):
+            raise TypeError(f"RangeAssociation.planar={self.planar!r} must be a bool")
+
+    @property
+    def gain(self) -> float:
+        return float(np.log(self.spread / (self.sigma * np.sqrt(2 * np.pi))))
+
+
+def range_matrix(frame: MeasurementFrame, bias: float = 0.0) -> np.ndarray:
+    """(N, N) measured robot-robot ranges less ``bias`` (the mean of both directions where
+    both came), NaN where none came or the robots carry more than one tag."""
+    lay, r = frame.layout, frame.ranges
+    n = lay.num_robots
+    out = np.full((n, n), np.nan)
+    if lay.tags_per_robot != 1 or not r.valid.any():
+        return out
+    owner = lay.sensor_owner
+    a, b = owner[r.tx], owner[r.rx]
+    ok = r.valid & (a >= 0) & (b >= 0) & (a != b)
+    total, count = np.zeros((n, n)), np.zeros((n, n))
+    for x, y in ((a, b), (b, a)):
+        np.add.at(total, (x[ok], y[ok]), r.value[ok] - bias)
+        np.add.at(count, (x[ok], y[ok]), 1.0)
+    has = count > 0
+    out[has] = total[has] / count[has]
+    return out
+
+
+def associate_by_ranges(frame: MeasurementFrame, bias: float = 0.0,
+                        opt: RangeAssociation | None = None) -> np.ndarray:
+    """(N, K) robot per detection as :func:`~amber_loc.trackers.pgo.associate_nearest` (-1
+    unmatched or clutter, -2 padding), from ranges and bearings only (module docstring)."""
+    opt = opt or RangeAssociation()
+    b = frame.bearings
+    out = np.where(b.valid, -1, -2).astype(np.int64)
+    rng = range_matrix(frame, bias)
+    if not np.isfinite(rng).any():
+        return out
+    for i in np.nonzero(b.valid.any(1))[0]:
+        dets = np.nonzero(b.valid[i])[0]
+        vec = b.vectors[i, dets]
+        if opt.planar:
+            keep = np.abs(np.degrees(np.arcsin(np.clip(vec[:, 2], -1, 1)))) \
+                <= opt.max_elevation_deg
+            dets, vec = dets[keep], vec[keep]
+        robots = np.nonzero(np.isfinite(rng[i]) & (np.arange(rng.shape[0]) != i))[0]
+        if dets.size < 2 or robots.size < 2 or dets.size > opt.max_detections \
+                or robots.size > opt.max_robots:
+            continue
+        labels = _observer_labels(vec, robots, rng, int(i), opt)
+        out[i, dets[labels >= 0]] = labels[labels >= 0]
+    return out
+
+
+def _observer_labels(vec: np.ndarray, robots: np.ndarray, rng: np.ndarray, i: int,
+                     opt: RangeAssociation) -> np.ndarray:
+    """(D,) robot of each of observer ``i``'s detections ``vec`` (D, 3), -1 where abstaining."""
+    d, r = vec.shape[0], robots.size
+    flat = vec[:, :2] / np.maximum(np.linalg.norm(vec[:, :2], axis=1, keepdims=True), 1e-9)
+    place = rng[i, robots][None, :, None] * flat[:, None, :]  # (D, R, 2): d shows robot k
+    sub = rng[np.ix_(robots, robots)]
+    # pair[d, k, e, m]: score of "d shows robots[k] and e shows robots[m]"
+    gap = np.linalg.norm(place[:, :, None, None, :] - place[None, None, :, :, :], axis=-1)
+    err = gap - sub[None, :, None, :]
+    g = opt.gain
+    pair = np.where(np.isfinite(err), np.maximum(g - err ** 2 / (2 * opt.sigma ** 2), -g), 0.0)
+    best = np.full((d, r + 1), -np.inf)  # best total score with detection d labelled (k | clutter)
+    _enumerate(pair, d, r, best)
+    choice = best.argmax(1)
+    top = best[np.arange(d), choice]
+    rest = best.copy()
+    rest[np.arange(d), choice] = -np.inf
+    sure = (choice < r) & (top - rest.max(1) >= opt.margin)
+    return np.where(sure, robots[np.minimum(choice, r - 1)], -1)
+
+
+def _enumerate(pair: np.ndarray, d: int, r: int, best: np.ndarray) -> None:
+    """Depth-first over every partial injective labelling of d detections with r robots
+    (label r = clutter), updating ``best[e, label]`` with each full labelling's score."""
+    labels = np.full(d, r)
+    used = np.zeros(r, bool)
+
+    def rec(e: int, score: float) -> None:
+        if e == d:
+            idx = np.arange(d)
+            np.maximum.at(best, (idx, labels), score)
+            return
+        labels[e] = r
+        rec(e + 1, score)
+        for k in range(r):
+            if used[k]:
+                continue
+            add = sum(pair[f, labels[f], e, k] for f in range(e) if labels[f] < r)
+            used[k], labels[e] = True, k
+            rec(e + 1, score + add)
+            used[k] = False
+        labels[e] = r
+
+    rec(0, 0.0)
+
+
+def merge_associations(prior: np.ndarray, ranged: np.ndarray) -> np.ndarray:
+    """(N, K) ``prior``-based labels overridden by the range-consistent ``ranged`` ones where
+    those decided; a prior-based label of a robot that ``ranged`` gives another detection of
+    the same observer becomes -1 (each robot once per observer)."""
+    out = np.where(ranged >= 0, ranged, prior)
+    n = out.shape[0]
+    taken = np.zeros((n, int(max(prior.max(initial=0), ranged.max(initial=0))) + 1), bool)
+    obs, det = np.nonzero(ranged >= 0)
+    taken[obs, ranged[obs, det]] = True
+    clash = (ranged < 0) & (prior >= 0) & taken[np.arange(n)[:, None], np.maximum(prior, 0)]
+    return np.where(clash, -1, out)
