@@ -45,6 +45,8 @@ def test_exact_scene_is_labelled_right(seq):
     frame = _scene(seq, XY, [3, 1, 2])
     out = associate_by_ranges(frame)
     assert out[0, :3].tolist() == [3, 1, 2] and (out[1:] == -2).all()
+    over = associate_by_ranges(frame, opt=RangeAssociation(max_hypotheses=2))
+    assert (over[0, :3] == -1).all()  # over the budget: abstain
     rng = range_matrix(frame)
     assert np.allclose(rng[0, 1], np.linalg.norm(XY[1])) and np.isnan(np.diag(rng)).all()
 
@@ -86,7 +88,7 @@ def test_merge_keeps_each_robot_once():
 
 
 @pytest.mark.parametrize("field,value", [("sigma", 0.0), ("margin", -1.0),
-                                         ("max_detections", 11), ("spread", True)])
+                                         ("max_hypotheses", 0), ("spread", True)])
 def test_bad_settings_raise(field, value):
     with pytest.raises(ValueError, match=f"RangeAssociation.{field}="):
         RangeAssociation(**{field: value})

@@ -24,8 +24,9 @@ clutter.
 The cost does not depend on a pose estimate, so it is right or abstains however wrong the
 tracker's state is: what a tracker needs in the frames after an initialization, when a wrong
 rotation of its first layout turns a prior-based association against it. Single-tag robots
-only (:func:`range_matrix`); observers with more than ``max_detections`` candidate
-detections or candidate robots are left unmatched (the enumeration grows as ``(R+1)^D``).
+only (:func:`range_matrix`). The labellings are enumerated exactly, after dropping every
+label no consistent pair supports (which changes no maximum); an observer that would still
+need more than ``max_hypotheses`` of them is left unmatched.
 """
 
 from __future__ import annotations
@@ -45,15 +46,14 @@ class RangeAssociation(Checked):
     """Settings of :func:`associate_by_ranges` (validated; ValueError names the field):
     pair-error ``sigma`` (m), the ``spread`` (m) of a wrong pair's error, the score
     ``margin`` a label needs over every other, ``planar`` / ``max_elevation_deg`` (the horizon
-    test), and the largest ``max_detections`` / ``max_robots`` one observer enumerates."""
+    test), and the most labellings one observer scores (``max_hypotheses``)."""
 
     sigma: float = num(0.3, 0.0, 10.0, lo_open=True)
     spread: float = num(10.0, 0.0, lo_open=True, finite=True)
     margin: float = num(2.0, 0.0, finite=True)
     planar: bool = True
     max_elevation_deg: float = num(2.0, 0.0, 90.0)
-    max_detections: int = num(6, 1, 10, integer=True)
-    max_robots: int = num(7, 1, 10, integer=True)
+    max_hypotheses: int = num(2000, 1, 10_000_000, integer=True)
 
     def _check(self) -> None:
         if not isinstance(self.planar, bool):
@@ -102,8 +102,7 @@ def associate_by_ranges(frame: MeasurementFrame, bias: float = 0.0,
                 <= opt.max_elevation_deg
             dets, vec = dets[keep], vec[keep]
         robots = np.nonzero(np.isfinite(rng[i]) & (np.arange(rng.shape[0]) != i))[0]
-        if dets.size < 2 or robots.size < 2 or dets.size > opt.max_detections \
-                or robots.size > opt.max_robots:
+        if dets.size < 2 or robots.size < 2:
             continue
         labels = _observer_labels(vec, robots, rng, int(i), opt)
         out[i, dets[labels >= 0]] = labels[labels >= 0]
@@ -122,8 +121,9 @@ def _observer_labels(vec: np.ndarray, robots: np.ndarray, rng: np.ndarray, i: in
     err = gap - sub[None, :, None, :]
     g = opt.gain
     pair = np.where(np.isfinite(err), np.maximum(g - err ** 2 / (2 * opt.sigma ** 2), -g), 0.0)
-    best = np.full((d, r + 1), -np.inf)  # best total score with detection d labelled (k | clutter)
-    _enumerate(pair, d, r, best)
+    best = _best_per_label(pair, opt.max_hypotheses)
+    if best is None:
+        return np.full(d, -1)
     choice = best.argmax(1)
     top = best[np.arange(d), choice]
     rest = best.copy()
@@ -132,29 +132,41 @@ def _observer_labels(vec: np.ndarray, robots: np.ndarray, rng: np.ndarray, i: in
     return np.where(sure, robots[np.minimum(choice, r - 1)], -1)
 
 
-def _enumerate(pair: np.ndarray, d: int, r: int, best: np.ndarray) -> None:
-    """Depth-first over every partial injective labelling of d detections with r robots
-    (label r = clutter), updating ``best[e, label]`` with each full labelling's score."""
-    labels = np.full(d, r)
-    used = np.zeros(r, bool)
+def _best_per_label(pair: np.ndarray, budget: int) -> np.ndarray | None:
+    """(D, R+1) best total score of the partial injective labellings of D detections with R
+    robots (label R = clutter) that give detection d each label, from the pair scores
+    ``pair`` (D, R, D, R); None when more than ``budget`` labellings would be scored.
 
-    def rec(e: int, score: float) -> None:
-        if e == d:
-            idx = np.arange(d)
-            np.maximum.at(best, (idx, labels), score)
-            return
-        labels[e] = r
-        rec(e + 1, score)
-        for k in range(r):
-            if used[k]:
+    A label (d, k) no positive pair supports is left out: turning d to clutter in any
+    labelling that uses it loses nothing, so no maximum and no margin changes. The rest are
+    grown detection by detection as arrays (rows = labellings), scored incrementally; the
+    product of the detections' label counts, an upper bound on the count, rules out at once
+    an observer far over the budget."""
+    d, r = pair.shape[:2]
+    allowed = (pair.reshape(d, r, -1).max(-1) > 0.0) if d > 1 else np.zeros((d, r), bool)
+    if np.prod(1.0 + allowed.sum(1)) > 20.0 * budget:  # bound on the count: far too many
+        return None
+    padded = np.zeros((d, r + 1, d, r + 1))
+    padded[:, :r, :, :r] = pair
+    labs = np.zeros((1, 0), np.int64)
+    score = np.zeros(1)
+    for e in range(d):
+        grown_l, grown_s = [np.column_stack([labs, np.full(len(labs), r)])], [score]
+        for k in np.nonzero(allowed[e])[0]:
+            free = ~(labs == k).any(1)
+            if not free.any():
                 continue
-            add = sum(pair[f, labels[f], e, k] for f in range(e) if labels[f] < r)
-            used[k], labels[e] = True, k
-            rec(e + 1, score + add)
-            used[k] = False
-        labels[e] = r
-
-    rec(0, 0.0)
+            sub = labs[free]
+            add = padded[np.arange(e), sub, e, k].sum(1) if e else np.zeros(len(sub))
+            grown_l.append(np.column_stack([sub, np.full(len(sub), k)]))
+            grown_s.append(score[free] + add)
+        labs, score = np.concatenate(grown_l), np.concatenate(grown_s)
+        if len(labs) > budget:
+            return None
+    best = np.full((d, r + 1), -np.inf)
+    for e in range(d):
+        np.maximum.at(best[e], labs[:, e], score)
+    return best
 
 
 def merge_associations(prior: np.ndarray, ranged: np.ndarray) -> np.ndarray:
