@@ -17,7 +17,7 @@ solved in ONE batched Levenberg-Marquardt call):
    ``range_association`` (on) in robot-frame views the labels that single-tag robots' ranges
    decide without any estimate override those
    (:func:`~amber_loc.matching.ranges.associate_by_ranges`; three samples of 12-13 300-frame
-   lab trajectories: PGO lower on all six, AnyAmber on three of four; README, "Session 14");
+   lab trajectories: PGO lower on all six, AnyAmber on five of six; README, "Session 14");
 3. the unified problem (:func:`~amber_loc.problem.build_problem`) turned into factors: a pose
    prior per base robot, a robust (Huber) range factor per range, a bearing factor per associated
    detection; the reference robot is an extra pose held fixed at the identity;
