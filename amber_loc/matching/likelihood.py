@@ -46,6 +46,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.special import expit, ndtr
 
 from amber_env.checked import Checked, num
+from amber_env.geometry import wrap_angle
+from amber_loc.problem import to_reference
 
 from .matcher import Matcher
 
@@ -74,10 +76,6 @@ class CameraModel(Checked):
         if self.detect_prob >= 1.0:
             raise ValueError(f"CameraModel.detect_prob={self.detect_prob!r} is not allowed; "
                              "allowed (0, 1): a sure detection leaves no room for misses")
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def _sigmas(cov: np.ndarray | None, n: int, default: tuple[float, float, float]
@@ -160,9 +158,8 @@ class LikelihoodMatcher(Matcher):
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Steps 1-3 for observer ``i``: matched (prior rows, detection cols) and the scores."""
         pos, zs, ys = sig
-        d = poses[tgt, :3] - poses[i, :3]
-        c, s = np.cos(poses[i, 3]), np.sin(poses[i, 3])
-        bx, by = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        body = to_reference(poses[tgt], poses[i])  # (R, 4) in the observer's body frame
+        bx, by, dz = body[:, 0], body[:, 1], body[:, 2]
         r = np.maximum(np.hypot(bx, by), _MIN_RANGE)
         az0 = np.arctan2(by, bx)
         var = pos[i] ** 2 + pos[tgt] ** 2
@@ -171,7 +168,7 @@ class LikelihoodMatcher(Matcher):
         if self.planar:
             el, sel = np.zeros_like(r), np.full_like(r, np.sqrt(2) * cam)
         else:
-            el = np.arctan2(d[:, 2], r)
+            el = np.arctan2(dz, r)
             sel = np.sqrt(np.minimum((zs[i] ** 2 + zs[tgt] ** 2) / r ** 2, 1.0) + cam ** 2)
         det_az = np.arctan2(vec[:, 1], vec[:, 0])
         det_el = np.arcsin(np.clip(vec[:, 2], -1.0, 1.0))
@@ -181,12 +178,12 @@ class LikelihoodMatcher(Matcher):
             az = az0 - corr[2] - (corr[0] * np.sin(az0) - corr[1] * np.cos(az0)) / r
             p = self._detect_prob(az, r, saz, half, rng_max)
             score = (np.log(p / (1 - p))[:, None]
-                     + _loglik(_wrap(det_az[None, :] - az[:, None]), saz[:, None])
+                     + _loglik(wrap_angle(det_az[None, :] - az[:, None]), saz[:, None])
                      + _loglik(det_el[None, :] - el[:, None], sel[:, None]) - clutter[None, :])
             rows, cols = assign_scores(score)
             if step == self.refine or rows.size == 0:
                 break
-            corr = self._correction(_wrap(det_az[cols] - az0[rows]), az0[rows], r[rows],
+            corr = self._correction(wrap_angle(det_az[cols] - az0[rows]), az0[rows], r[rows],
                                     pos[tgt[rows]], pos[i], ys[i], cam)
         return rows, cols, score
 
@@ -196,7 +193,7 @@ class LikelihoodMatcher(Matcher):
         p = self.camera.detect_prob * ndtr((half - np.abs(az)) / saz) * (r < rng_max)
         if self.camera.robot_radius > 0 and r.size > 1:
             width = np.arcsin(np.clip(self.camera.robot_radius / r, 0.0, 1.0))  # of occluder m
-            gap = np.abs(_wrap(az[:, None] - az[None, :]))  # (j, m)
+            gap = np.abs(wrap_angle(az[:, None] - az[None, :]))  # (j, m)
             spread = np.sqrt(saz[:, None] ** 2 + saz[None, :] ** 2)
             hide = ndtr((width[None, :] - gap) / spread) * (r[None, :] < r[:, None])
             p = p * np.prod(1.0 - hide, axis=1)

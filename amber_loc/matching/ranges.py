@@ -37,6 +37,7 @@ import numpy as np
 
 from amber_env.checked import Checked, num
 from amber_env.measurements import MeasurementFrame
+from amber_loc.trackers.init import pair_ranges
 
 __all__ = ["RangeAssociation", "range_matrix", "associate_by_ranges", "merge_associations"]
 
@@ -65,22 +66,14 @@ class RangeAssociation(Checked):
 
 
 def range_matrix(frame: MeasurementFrame, bias: float = 0.0) -> np.ndarray:
-    """(N, N) measured robot-robot ranges less ``bias`` (the mean of both directions where
-    both came), NaN where none came or the robots carry more than one tag."""
-    lay, r = frame.layout, frame.ranges
-    n = lay.num_robots
-    out = np.full((n, n), np.nan)
-    if lay.tags_per_robot != 1 or not r.valid.any():
-        return out
-    owner = lay.sensor_owner
-    a, b = owner[r.tx], owner[r.rx]
-    ok = r.valid & (a >= 0) & (b >= 0) & (a != b)
-    total, count = np.zeros((n, n)), np.zeros((n, n))
-    for x, y in ((a, b), (b, a)):
-        np.add.at(total, (x[ok], y[ok]), r.value[ok] - bias)
-        np.add.at(count, (x[ok], y[ok]), 1.0)
-    has = count > 0
-    out[has] = total[has] / count[has]
+    """(N, N) measured robot-robot ranges less ``bias`` (:func:`~amber_loc.trackers.init.
+    pair_ranges`: the mean of both directions), NaN where none came, on the diagonal, or
+    everywhere when the robots carry more than one tag."""
+    n = frame.layout.num_robots
+    if frame.layout.tags_per_robot != 1:
+        return np.full((n, n), np.nan)
+    out = pair_ranges(frame) - bias
+    np.fill_diagonal(out, np.nan)
     return out
 
 

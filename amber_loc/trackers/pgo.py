@@ -373,7 +373,6 @@ class PGOTracker:
         self._joint: ViewJointCovariance | None = None  # joint_prior: per-view covariances
         self._revotes = PendingRevotes(0, 0, self.opt.revote_frames)
         self._range_odo = RangeOdometryCheck(self.opt.range_odometry_frames, self.opt.bias)
-        self._ranged: tuple[MeasurementFrame, np.ndarray] | None = None
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -720,9 +719,10 @@ class PGOTracker:
         """One :class:`~amber_loc.problem.Problem` per view from the predicted state;
         ``values`` (M,) or one (M,) array per view (NaN: dropped)."""
         problems = []
+        ranged = self._ranged_labels(frame)
         for v, ref in enumerate(self.refs):
             val = values[v] if isinstance(values, list) else values
-            assoc = self._association(frame, v, truth)
+            assoc = self._association(frame, v, truth, ranged)
             problems.append(build_problem(frame, ref=int(ref), association=assoc,
                                           prior=self.poses[v], prior_cov=self.cov[v],
                                           ref_pose=None if ref == REF_MAP else np.zeros(4),
@@ -873,8 +873,11 @@ class PGOTracker:
         self._turn_score[v] = 0.0
         self._revotes.clear(v)
 
-    def _association(self, frame: MeasurementFrame, v: int,
-                     truth: GroundTruth | None) -> np.ndarray | None:
+    def _association(self, frame: MeasurementFrame, v: int, truth: GroundTruth | None,
+                     ranged: np.ndarray | None = None) -> np.ndarray | None:
+        """View ``v``'s association (module docstring, step 2); ``ranged``: the frame's
+        range-consistent labels (:meth:`_ranged_labels`), which override it in robot-frame
+        views."""
         mode = self.opt.association
         if mode == "none" or self._warming(frame, v):  # (never with the true association)
             return None
@@ -886,19 +889,22 @@ class PGOTracker:
             out = associate_nearest(frame, self.poses[v], self.opt.cos_threshold)
         else:
             out = self._matcher(v).associate(frame, self.poses[v], self.cov[v], truth=truth)
-        if not self.opt.range_association or self.refs[v] == REF_MAP:
+        if ranged is None or self.refs[v] == REF_MAP:
             return out
-        return self._with_ranges(frame, out)
+        from ..matching.ranges import merge_associations
+        return merge_associations(out, ranged)
 
-    def _with_ranges(self, frame: MeasurementFrame, out: np.ndarray) -> np.ndarray:
-        """``range_association``, robot-frame views: the labels the ranges decide override the
-        prior-based ones (:func:`~amber_loc.matching.ranges.associate_by_ranges`, computed once
-        a frame; every view gets the same, as they depend on no estimate; a no-op unless the
-        robots carry one tag each)."""
-        from ..matching.ranges import associate_by_ranges, merge_associations
-        if self._ranged is None or self._ranged[0] is not frame:
-            self._ranged = (frame, associate_by_ranges(frame, self.opt.bias))
-        return merge_associations(out, self._ranged[1])
+    def _ranged_labels(self, frame: MeasurementFrame) -> np.ndarray | None:
+        """``range_association``: the labels single-tag robots' ranges decide this frame
+        (:func:`~amber_loc.matching.ranges.associate_by_ranges`; one call for every view, as
+        they depend on no estimate), or None where they cannot act (option off, the true or no
+        association, no robot-frame view, no detection, more than one tag per robot)."""
+        if not self.opt.range_association or self.opt.association in ("truth", "none") \
+                or (self.refs == REF_MAP).all() or not frame.bearings.valid.any() \
+                or frame.layout.tags_per_robot != 1:
+            return None
+        from ..matching.ranges import associate_by_ranges
+        return associate_by_ranges(frame, self.opt.bias)
 
     def _matcher(self, v: int):
         """View ``v``'s matcher (each view matches with its own prior and keeps its own
