@@ -85,6 +85,21 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     assert held[0]["skip"] == 1
     both = _load("extra_trajectories").main(scenes="square", count=2, frames=6, variants="pgo")
     assert held[0]["rmse_m"] == both[0]["rmse_m"][1:]  # skip 1 = the second of two
+    diag = _load("association_diagnostics")
+    rows = diag.main(study="start", scene="lab-los", count=0, frames=6, truth_frames="2")
+    assert [r["variant"] for r in rows] == ["truth-first-2", "oracle-start"]
+    assert all(np.isfinite(r["mean_rmse_m"]) for r in rows)
+    rows = diag.main(study="labels", scene="lab-los", count=0, frames=6, robots="4")
+    assert 0.0 <= rows[0]["recall"] <= 1.0 and rows[1]["ms_per_frame"] > 0
+    rows = diag.main(study="in-loop", scene="lab-los", frames=6, specs="pgo")
+    assert rows[0]["robot_detections"] >= rows[0]["right"] + rows[0]["wrong"]
+    rows = diag.main(study="breakdown", robots="4", frames=5,
+                     specs="handcraft@0.99;likelihood:robot_radius=0")
+    assert [r["spec"] for r in rows] == ["handcraft@0.99", "likelihood:robot_radius=0"]
+    rows = diag.main(study="reorient", scene="lab-los", count=0, frames=6, truth_frames="3")
+    assert len(rows[0]["restarts"]) == 1
+    rows = diag.main(study="loop-speed", robots="3", seconds=0.2, repeats=1)
+    assert rows[0]["labels_on_steps_per_s"] > 0
     for n in names:
         assert hasattr(_load(n), "main"), n
 
