@@ -40,8 +40,13 @@ def amber_stepper(robots: int, tags: int = 2, anchors: int = 8, seed: int = 0) -
 
 
 def mpe2_stepper(n: int, seed: int = 0) -> Stepper:
-    """PettingZoo MPE ``simple_spread_v3`` with N agents, continuous actions."""
-    from mpe2 import simple_spread_v3
+    """PettingZoo MPE ``simple_spread_v3`` with N agents, continuous actions (mpe2 < 1.2, as
+    pinned by the 'bench' extra; 1.2 renamed it ``simple_spread_v4`` with other defaults)."""
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError as e:
+        raise ImportError("amber bench env compares against mpe2's simple_spread_v3, which "
+                          "mpe2 1.2 removed: pip install 'mpe2>=1.0,<1.2'") from e
     env = simple_spread_v3.parallel_env(N=n, max_cycles=10**7, continuous_actions=True)
     env.reset(seed=seed)
     for a in env.possible_agents:

@@ -15,8 +15,9 @@ Studies (``--study``):
 * ``breakdown``: a matcher on the matching bench's scenes (Table X's prior): right, given
   another robot (of which the camera could not see), unmatched, clutter matched, F1;
   ``likelihood`` variants switch its terms off (``likelihood:robot_radius=0:planar=false``);
-* ``loop-speed``: env + localization wrapper steps/s with PGO, the range-consistent labels on
-  and off, rounds interleaved in one process;
+* ``loop-speed``: env + localization wrapper steps/s with PGO, ``--setting labels``: the
+  range-consistent labels on and off over rounds; ``starts``: 6 start hypotheses against one,
+  over whole episodes; the two interleaved in one process;
 * ``reorient`` (tried, not kept): at frame ``truth_frames``, every single-tag view re-oriented
   by :func:`~amber_loc.trackers.view_rotation.rotation_score` summed over the frames so far
   (each frame's MDS layout aligned to the last one's by Procrustes, the reference's turn from
@@ -77,6 +78,7 @@ def _tracker(bias: float, truth_frames: int = 0, **opts: Any):
                 self.pairs.append((out[ref], lab[ref]))
             return out
 
+    opts.setdefault("start_hypotheses", 1)  # one start: what the first frames decide alone
     tr = Probe(PGOOptions(bias=bias, **opts))
     tr.reset()
     return tr
@@ -94,7 +96,7 @@ def _oracle_start(current: dict):
     the truth (``current["truth"]``, the frame's ground truth)."""
     import amber_loc.trackers.init as init
 
-    def orient(poses, frame, ref, cos_match=0.98, soft=True):
+    def orient(poses, frame, ref, cos_match=0.98, soft=True, rank=0):
         g = current["truth"]
         c, s = np.cos(g.yaw[ref]), np.sin(g.yaw[ref])
         d = g.position[:, :2] - g.position[ref, :2]
@@ -301,23 +303,47 @@ def study_breakdown(specs: str, robots: str, frames: int) -> list[dict]:
     return rows
 
 
-def study_loop_speed(robots: str, seconds: float, repeats: int) -> list[dict]:
+LOOP_SETTINGS = {"labels": ("range_association", (True, False)),
+                 "starts": ("start_hypotheses", (6, 1))}
+
+
+def _episode_rate(env: Any, actions: np.ndarray, seed: int) -> float:
+    """Env steps per second over one whole episode from ``reset(seed=seed)``."""
+    env.reset(seed=seed)
+    agents = list(env.possible_agents)
+    steps, t0 = 0, time.perf_counter()
+    while env.agents:
+        env.step({a: actions[steps % len(actions), i] for i, a in enumerate(agents)})
+        steps += 1
+    return steps / (time.perf_counter() - t0)
+
+
+def study_loop_speed(robots: str, seconds: float, repeats: int,
+                     setting: str = "labels") -> list[dict]:
+    """The PGO-wrapped env's steps/s with ``setting`` on and off, interleaved: ``labels``
+    (the range-consistent labels) over rounds of ``seconds``; ``starts`` (6 start hypotheses
+    against 1) over whole episodes (they cost only an episode's first frames)."""
     from agents.bench import _rate
     from amber_env import swarm_v0
     from amber_loc.wrappers import LocalizationWrapper
+    field, values = LOOP_SETTINGS[setting]
     rows = []
     for n in [int(x) for x in robots.split(",")]:
         envs = {on: LocalizationWrapper(swarm_v0.parallel_env("cluttered_lab", num_robots=n),
-                                        "pgo", seed=0, range_association=on)
-                for on in (True, False)}
-        dim = envs[True].action_space(envs[True].possible_agents[0]).shape[0]
+                                        "pgo", seed=0, **{field: on})
+                for on in values}
+        dim = envs[values[0]].action_space(envs[values[0]].possible_agents[0]).shape[0]
         actions = np.random.default_rng(0).uniform(-1, 1, (256, n, dim)).astype(np.float32)
-        rates: dict[bool, list[float]] = {True: [], False: []}
+        rates: dict[Any, list[float]] = {on: [] for on in values}
         for r in range(repeats):
-            for on in (True, False):
-                rates[on].append(_rate(envs[on], actions, seconds, r))
-        rows.append({"robots": n, "labels_on_steps_per_s": float(np.median(rates[True])),
-                     "labels_off_steps_per_s": float(np.median(rates[False]))})
+            for on in values:
+                rates[on].append(_rate(envs[on], actions, seconds, r) if setting == "labels"
+                                 else _episode_rate(envs[on], actions, r))
+        on, off = values
+        rows.append({"robots": n, "setting": f"{field}={on} vs {off}",
+                     f"{setting}_on_steps_per_s": float(np.median(rates[on])),
+                     f"{setting}_off_steps_per_s": float(np.median(rates[off])),
+                     "rounds": {str(k): v for k, v in rates.items()}})
     return rows
 
 
@@ -326,12 +352,14 @@ def main(study: str = "start", scene: str = "lab-los", count: int = 12, frames: 
          specs: str = ("pgo:range_association=false;"
                        "pgo:association=likelihood:range_association=false"),
          seconds: float = 3.0, repeats: int = 3, ranges: bool = False,
-         json_path: str | None = None) -> list[dict]:
+         json_path: str | None = None, setting: str = "labels") -> list[dict]:
     """Run one study (module docstring) and print / write its rows; ``ranges``: the PGO
     tracker of ``start`` and ``reorient`` with the range-consistent labels (off: session 13's
-    tracker, the README's diagnostics)."""
+    tracker, the README's diagnostics); ``setting``: what ``loop-speed`` switches."""
     if study not in STUDIES:
         raise ValueError(f"study={study!r} is not allowed; allowed: {list(STUDIES)}")
+    if setting not in LOOP_SETTINGS:
+        raise ValueError(f"setting={setting!r} is not allowed; allowed: {list(LOOP_SETTINGS)}")
     torch.set_num_threads(1)
     if study == "start":
         rows = study_start(scene, count, frames, truth_frames, ranges)
@@ -344,7 +372,7 @@ def main(study: str = "start", scene: str = "lab-los", count: int = 12, frames: 
     elif study == "reorient":
         rows = study_reorient(scene, count, frames, int(truth_frames.split(",")[0]), ranges)
     else:
-        rows = study_loop_speed(robots, seconds, repeats)
+        rows = study_loop_speed(robots, seconds, repeats, setting)
     for row in rows:
         if "rmse_m" in row and isinstance(row["rmse_m"], list):
             row["mean_rmse_m"] = float(np.mean(row["rmse_m"]))
@@ -371,4 +399,6 @@ if __name__ == "__main__":
     ap.add_argument("--ranges", action="store_true",
                     help="start / reorient: PGO with the range-consistent labels")
     ap.add_argument("--json", default=None, dest="json_path")
+    ap.add_argument("--setting", default="labels", choices=tuple(LOOP_SETTINGS),
+                    help="loop-speed: the range-consistent labels or the start hypotheses")
     main(**vars(ap.parse_args()))

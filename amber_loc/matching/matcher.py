@@ -39,7 +39,8 @@ __all__ = ["METHODS", "DEFAULT_CHECKPOINT", "Matcher", "HandcraftMatcher", "Trut
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "matching.pt"
 METHODS = ("truth", "handcraft@0.9", "handcraft@0.99", "likelihood", "gnn-win1",
            "tgnn-split-win3", "tgnn-split-win5", "tgnn-seq-win3", "tgnn-seq-win5",
-           "tgnn-compact-win3", "tgnn-compact-win5")
+           "tgnn-compact-win3", "tgnn-compact-win5", "likelihood+joint",
+           "tgnn-compact-win3+joint")
 _STRATEGY = {"split": "split", "seq": "sequential", "compact": "compact"}
 
 
@@ -51,6 +52,10 @@ class Matcher:
     def reset(self) -> None:
         """Forget the history (a new episode)."""
         self.last_scores = None
+
+    def forget_last(self) -> None:
+        """Drop the last ``associate`` call's frame from any history (it is about to be
+        associated again on a corrected prior; :class:`~.joint.JointMatcher`)."""
 
     def associate(self, frame: MeasurementFrame, poses: np.ndarray,
                   cov: np.ndarray | None = None, truth: GroundTruth | None = None) -> np.ndarray:
@@ -120,6 +125,10 @@ class NetworkMatcher(Matcher):
         super().reset()
         self._hist.clear()
 
+    def forget_last(self) -> None:
+        if self._hist:
+            self._hist.popleft()
+
     def _sigmas(self, n: int, cov: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         if cov is None:
             return np.full(n, self.pos_sigma), np.full(n, self.yaw_sigma)
@@ -187,7 +196,16 @@ class NetworkMatcher(Matcher):
 
 def parse_method(method: str) -> tuple[str, dict]:
     """'handcraft@0.99' -> ('handcraft', {cos}); 'tgnn-compact-win3' -> ('network', {strategy,
-    window}); 'gnn-win1'; 'truth'. ValueError lists the allowed methods."""
+    window}); 'gnn-win1'; 'truth'; any of them but 'truth' + '+joint' -> the same with
+    ``{"joint": True}`` (:class:`~.joint.JointMatcher`). ValueError lists the allowed methods."""
+    if method.endswith("+joint"):
+        try:
+            kind, opts = parse_method(method[: -len("+joint")])
+        except ValueError:
+            kind, opts = "truth", {}
+        if kind != "truth" and "joint" not in opts:
+            return kind, {**opts, "joint": True}
+        _not_allowed(method)
     if method in ("truth", "likelihood"):
         return method, {}
     m = re.fullmatch(r"handcraft@([0-9.]+)", method)
@@ -198,8 +216,14 @@ def parse_method(method: str) -> tuple[str, dict]:
     m = re.fullmatch(r"tgnn-(split|seq|compact)-win([1-5])", method)
     if m:
         return "network", {"strategy": _STRATEGY[m.group(1)], "window": int(m.group(2))}
+    _not_allowed(method)
+    raise AssertionError  # (unreachable)
+
+
+def _not_allowed(method: str) -> None:
     raise ValueError(f"method={method!r} is not allowed; allowed: {list(METHODS)} "
-                     f"(handcraft@<cos>, likelihood, tgnn-<split|seq|compact>-win<1..5>)")
+                     f"(handcraft@<cos>, likelihood, tgnn-<split|seq|compact>-win<1..5>, "
+                     f"each but truth optionally with '+joint')")
 
 
 INFERENCE_SINKHORN_ITERS = 30
@@ -215,6 +239,13 @@ def make_matcher(method: str, checkpoint: str | os.PathLike | None = None,
     default :data:`INFERENCE_SINKHORN_ITERS`, ``sinkhorn_tol``, ``threshold``, ``gate_deg``,
     ``gate_sigmas``) change inference settings of the network."""
     kind, opts = parse_method(method)
+    if opts.pop("joint", False):
+        from .joint import JointMatcher
+        return JointMatcher(_make(kind, opts, checkpoint, net, overrides))
+    return _make(kind, opts, checkpoint, net, overrides)
+
+
+def _make(kind: str, opts: dict, checkpoint, net, overrides: dict) -> Matcher:
     if kind == "truth":
         return TruthMatcher()
     if kind == "handcraft":

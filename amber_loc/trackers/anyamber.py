@@ -431,7 +431,13 @@ class AnyAmberTracker(PGOTracker):
             assert res is not None
         info = {"association": self.opt.association, "stages": a.stages,
                 "ms": dict(self.timings)}
-        return Estimate(frame.time, refs.copy(), *res, info)
+        return self._starts.update(frame, truth, Estimate(frame.time, refs.copy(), *res, info))
+
+    def _sibling(self, rank: int) -> AnyAmberTracker:
+        """A start hypothesis (:mod:`~.multistart`): this tracker, same model, but for
+        ``start_rank``."""
+        pgo = replace(self.aopt.pgo, start_rank=rank, start_hypotheses=1)
+        return AnyAmberTracker(self.model, replace(self.aopt, pgo=pgo), self.seed)
 
 
 def _split(arrays: tuple[np.ndarray, ...], counts: list[int]) -> list[tuple[np.ndarray, ...]]:
@@ -478,6 +484,15 @@ def update_many(trackers: list[AnyAmberTracker],
         raise ValueError(f"update_many does not batch joint covariances (AnyAmberOptions.pgo."
                          f"joint_prior={first.opt.joint_prior!r}); use 'none' or call "
                          "update() per tracker")
+    solo = [t._starts.wants(f) for t, f in zip(trackers, frames)]
+    if any(solo):  # start hypotheses run each tracker's own siblings: not batched
+        out = [t.update(f) if s else None for t, f, s in zip(trackers, frames, solo)]
+        rest = [k for k, s in enumerate(solo) if not s]
+        for k, e in zip(rest, update_many([trackers[k] for k in rest], [frames[k] for k in rest])):
+            out[k] = e
+        return out  # type: ignore[return-value]
+    for t, f in zip(trackers, frames):
+        t._starts.passed(f)
     a = first.aopt
     with single_thread():
         refs, problems, bias = [], [], None

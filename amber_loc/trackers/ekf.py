@@ -251,7 +251,8 @@ def relative_ekf(opt: EKFOptions):
                                  gate_sigma=float(np.sqrt(opt.gate)), gate_frames="all",
                                  q_vel=opt.q_odom_vel,
                                  q_yaw=opt.q_odom_yaw, q_walk=opt.q_walk,
-                                 q_walk_yaw=opt.q_walk_yaw, cost_consensus=False))
+                                 q_walk_yaw=opt.q_walk_yaw, cost_consensus=False,
+                                 start_hypotheses=1))
 
 
 def anchor_ranges_of(frame: MeasurementFrame, robot: int, bias: float = 0.0):

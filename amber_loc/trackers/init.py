@@ -29,7 +29,8 @@ from .view_rotation import (
 
 __all__ = ["init_map_poses", "locate_robots", "init_relative_poses", "propagate", "propagate_joint",
            "pair_ranges", "resolve_rotation", "bearing_matches", "yaw_vote", "explained_counts",
-           "rotation_scores", "pick_turn", "rotate_view", "ref_azimuth_errors", "TURNS"]
+           "rotation_scores", "pick_turn", "rotate_view", "ref_azimuth_errors", "TURNS",
+           "ranked_orientations"]
 
 
 def locate_robots(frame: MeasurementFrame, robots, rng: np.random.Generator,
@@ -83,10 +84,12 @@ def _fill_shortest_paths(d: np.ndarray) -> np.ndarray:
     return np.where(finite, d, d[finite].max() if finite.any() else 1.0)
 
 
-def init_relative_poses(frame: MeasurementFrame, ref: int, soft: bool = True) -> np.ndarray:
+def init_relative_poses(frame: MeasurementFrame, ref: int, soft: bool = True,
+                        rank: int = 0) -> np.ndarray:
     """(N, 4) poses in robot ``ref``'s frame (ref at the origin; yaws 0) from MDS + bearings
     (``soft``: a single-tag reference's orientation by :func:`~.view_rotation.rotation_score`,
-    else by the count of explained detections)."""
+    else by the count of explained detections; ``rank``: with ``soft`` and a single tag, the
+    ``rank``-th best distinct orientation, :func:`ranked_orientations`, instead of the best)."""
     n = frame.layout.num_robots
     d = _fill_shortest_paths(pair_ranges(frame))
     j = np.eye(n) - 1.0 / n
@@ -96,14 +99,15 @@ def init_relative_poses(frame: MeasurementFrame, ref: int, soft: bool = True) ->
     xy = v[:, top] * np.sqrt(np.maximum(w[top], 0.0))
     xy -= xy[ref]
     poses = np.column_stack([xy, np.zeros(n), np.zeros(n)])
-    return _yaws_from_ref_tags(_orient_about_ref(poses, frame, ref, soft=soft), frame, ref)
+    return _yaws_from_ref_tags(_orient_about_ref(poses, frame, ref, soft=soft, rank=rank),
+                               frame, ref)
 
 
 _ANGLES = np.linspace(-np.pi, np.pi, 120, endpoint=False)
 
 
 def _orient_about_ref(poses: np.ndarray, frame: MeasurementFrame, ref: int,
-                      cos_match: float = 0.98, soft: bool = True) -> np.ndarray:
+                      cos_match: float = 0.98, soft: bool = True, rank: int = 0) -> np.ndarray:
     """The rotation/reflection about the reference (MDS leaves it free) that explains most of
     the reference's own detections, ties broken by the fit of the ranges to the reference's
     tags (which see directions only weakly, through the tag baseline). A reference whose tag
@@ -112,7 +116,7 @@ def _orient_about_ref(poses: np.ndarray, frame: MeasurementFrame, ref: int,
     the camera's field of view), ties to the middle of the best plateau."""
     cost = _ref_tag_cost(poses, frame, ref)
     if soft and not cost.any():
-        return _orient_single_tag(poses, frame, ref)
+        return _orient_single_tag(poses, frame, ref, rank)
     err = ref_azimuth_errors(poses, frame, ref, _ANGLES, (1.0, -1.0))  # (2, A, D)
     score = (err <= float(np.arccos(cos_match))).sum(-1).astype(float)
     if not score.any() and not cost.any():
@@ -122,13 +126,39 @@ def _orient_about_ref(poses: np.ndarray, frame: MeasurementFrame, ref: int,
     return _transform_about_ref(poses, float(_ANGLES[k]), bool(f == 1), ref)
 
 
-def _orient_single_tag(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:
+def _orient_single_tag(poses: np.ndarray, frame: MeasurementFrame, ref: int,
+                       rank: int = 0) -> np.ndarray:
     score = rotation_score(poses, frame, ref, _ANGLES)
-    if np.ptp(score) < 1e-9:
+    f, k = ranked_orientations(score, rank + 1)[rank]
+    if f < 0:
         return poses  # nothing tells directions apart: keep the MDS orientation
-    f = int(np.unravel_index(int(score.argmax()), score.shape)[0])
-    k = plateau_middle(score[f] >= score[f].max() - 1e-9)
     return _transform_about_ref(poses, float(_ANGLES[k]), bool(f == 1), ref)
+
+
+def ranked_orientations(score: np.ndarray, count: int, apart: float = np.radians(30.0)
+                        ) -> list[tuple[int, int]]:
+    """The ``count`` best distinct orientations (flip, angle index) of a (2, A) score over
+    reflections and :data:`_ANGLES`: the best, then the best at least ``apart`` rad from every
+    one taken with the same reflection, and so on; each at the middle of its plateau of equal
+    score (the longest such plateau). A flat score (nothing tells directions apart) gives
+    ``(-1, 0)`` first (keep the MDS orientation), then the mirror image, the half turn and
+    its mirror image; fewer distinct modes than ``count`` repeat the last."""
+    if np.ptp(score) < 1e-9:
+        at = [int(np.argmin(np.abs(np.angle(np.exp(1j * (_ANGLES - a)))))) for a in (0, np.pi)]
+        flat = [(-1, 0), (1, at[0]), (0, at[1]), (1, at[1])]
+        return [flat[min(i, len(flat) - 1)] for i in range(count)]
+    picks: list[tuple[int, int]] = []
+    taken = np.zeros(score.shape, bool)
+    gap = np.abs(np.angle(np.exp(1j * (_ANGLES[:, None] - _ANGLES[None, :]))))  # (A, A)
+    for _ in range(count):
+        masked = np.where(taken, -np.inf, score)
+        if not np.isfinite(masked).any():
+            break
+        f, k = (int(i) for i in np.unravel_index(int(masked.argmax()), score.shape))
+        k = plateau_middle((score[f] >= score[f, k] - 1e-9) & ~taken[f])
+        picks.append((f, k))
+        taken[f] |= gap[k] < apart
+    return [picks[min(i, len(picks) - 1)] for i in range(count)]
 
 
 def _ref_tag_cost(poses: np.ndarray, frame: MeasurementFrame, ref: int) -> np.ndarray:

@@ -84,7 +84,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -124,6 +124,7 @@ from .init import (
     yaw_vote,
 )
 from .joint_state import ViewJointCovariance
+from .multistart import StartHypotheses
 from .plane_mirror import AnchorMirrorCheck
 from .range_odometry import RangeOdometryCheck
 from .revote import PendingRevotes
@@ -185,6 +186,10 @@ class PGOOptions(Checked):
     revote_frames: int = num(2, 1, integer=True)
     revote_reference: bool = False
     warmup_frames: int = num(5, 0, integer=True)
+    start_rank: int = num(0, 0, 7, integer=True)
+    start_hypotheses: int = num(6, 1, 8, integer=True)
+    start_frames: int = num(30, 1, integer=True)
+    start_weight: float = num(1.5, 0.0, finite=True)
     joint_prior: str = choice("none", "none", "ring", "weak", "all")
 
     def _check(self) -> None:
@@ -373,6 +378,12 @@ class PGOTracker:
         self._joint: ViewJointCovariance | None = None  # joint_prior: per-view covariances
         self._revotes = PendingRevotes(0, 0, self.opt.revote_frames)
         self._range_odo = RangeOdometryCheck(self.opt.range_odometry_frames, self.opt.bias)
+        self._starts = StartHypotheses(self)
+
+    def _sibling(self, rank: int) -> PGOTracker:
+        """A start hypothesis (:mod:`~.multistart`): this tracker but for ``start_rank``."""
+        opt = replace(self.opt, start_rank=rank, start_hypotheses=1)
+        return PGOTracker(opt, self.seed, self.matcher_net)
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
         n = frame.layout.num_robots
@@ -385,7 +396,8 @@ class PGOTracker:
         values = None if self.opt.gate_sigma is None else self._gated(frame)
         problems = self._problems(frame, truth, values, self.opt.range_sigma)
         res = self._solve(problems)
-        return Estimate(frame.time, refs.copy(), *res, {"association": self.opt.association})
+        est = Estimate(frame.time, refs.copy(), *res, {"association": self.opt.association})
+        return self._starts.update(frame, truth, est)
 
     def _warming(self, frame: MeasurementFrame, v: int) -> bool:
         """A :meth:`_ring_view` in its first ``warmup_frames`` frames: its bearings are not
@@ -859,7 +871,8 @@ class PGOTracker:
             poses, found = init_map_poses(frame, self._rng)
             sig = np.where(found, s_pos, 10.0)
         else:
-            poses = init_relative_poses(frame, ref, soft=self.opt.soft_orientation)
+            poses = init_relative_poses(frame, ref, soft=self.opt.soft_orientation,
+                                        rank=self.opt.start_rank)
             sig = np.full(frame.layout.num_robots, s_pos)
         self.poses[v] = poses
         self.cov[v] = np.zeros_like(self.cov[v])
@@ -872,6 +885,32 @@ class PGOTracker:
         self._age[v] = 0
         self._turn_score[v] = 0.0
         self._revotes.clear(v)
+
+    def adopt_view(self, other: PGOTracker, v: int) -> None:
+        """Take view ``v``'s whole state from ``other``, a tracker of the same options bar
+        ``start_rank`` that has run on the same frames (one of
+        :class:`~.multistart.StartHypotheses`); ``other`` must not be
+        used afterwards (its per-view objects move here)."""
+        if other.refs.shape != self.refs.shape or other.poses.shape != self.poses.shape:
+            raise ValueError(f"adopt_view: views {other.refs.tolist()} x {other.poses.shape[1]} "
+                             f"robots, this tracker has {self.refs.tolist()} x "
+                             f"{self.poses.shape[1]}; both must have run on the same frames")
+        for name in ("poses", "cov", "alive", "_lost", "_cost_ema", "_age", "_turn_score"):
+            getattr(self, name)[v] = getattr(other, name)[v]
+        for name in ("_matchers", "_headings", "_plane_mirrors"):
+            mine, theirs = getattr(self, name), getattr(other, name)
+            mine.pop(v, None)
+            if v in theirs:
+                mine[v] = theirs[v]
+        for name in ("turn", "count", "seen"):
+            getattr(self._revotes, name)[v] = getattr(other._revotes, name)[v]
+        if (self._joint is None) != (other._joint is None):
+            raise ValueError("adopt_view: one tracker keeps joint covariances, the other not")
+        if self._joint is not None and other._joint is not None:
+            self._joint.cov[v] = other._joint.cov[v]
+            self._joint.expected.pop(v, None)
+            if v in other._joint.expected:
+                self._joint.expected[v] = other._joint.expected[v]
 
     def _association(self, frame: MeasurementFrame, v: int, truth: GroundTruth | None,
                      ranged: np.ndarray | None = None) -> np.ndarray | None:
