@@ -22,12 +22,13 @@ __all__ = ["run_loop_bench"]
 TARGET_ENV_STEPS = 1500.0
 
 
-def _rate(env: Any, actions: np.ndarray, seconds: float, seed: int) -> float:
-    """Env steps per second over ``seconds`` (resetting at episode ends)."""
+def _rate(env: Any, actions: np.ndarray, seconds: float | None, seed: int) -> float:
+    """Env steps per second over ``seconds`` (resetting at episode ends), or over the one
+    episode from ``reset(seed=seed)`` with ``seconds=None``."""
     env.reset(seed=seed)
     agents = list(env.possible_agents)
     steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    while (env.agents if seconds is None else time.perf_counter() - t0 < seconds):
         if not env.agents:
             env.reset()
         env.step({a: actions[steps % len(actions), i] for i, a in enumerate(agents)})

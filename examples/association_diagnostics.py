@@ -307,17 +307,6 @@ LOOP_SETTINGS = {"labels": ("range_association", (True, False)),
                  "starts": ("start_hypotheses", (6, 1))}
 
 
-def _episode_rate(env: Any, actions: np.ndarray, seed: int) -> float:
-    """Env steps per second over one whole episode from ``reset(seed=seed)``."""
-    env.reset(seed=seed)
-    agents = list(env.possible_agents)
-    steps, t0 = 0, time.perf_counter()
-    while env.agents:
-        env.step({a: actions[steps % len(actions), i] for i, a in enumerate(agents)})
-        steps += 1
-    return steps / (time.perf_counter() - t0)
-
-
 def study_loop_speed(robots: str, seconds: float, repeats: int,
                      setting: str = "labels") -> list[dict]:
     """The PGO-wrapped env's steps/s with ``setting`` on and off, interleaved: ``labels``
@@ -337,8 +326,8 @@ def study_loop_speed(robots: str, seconds: float, repeats: int,
         rates: dict[Any, list[float]] = {on: [] for on in values}
         for r in range(repeats):
             for on in values:
-                rates[on].append(_rate(envs[on], actions, seconds, r) if setting == "labels"
-                                 else _episode_rate(envs[on], actions, r))
+                rates[on].append(_rate(envs[on], actions,
+                                       seconds if setting == "labels" else None, r))
         on, off = values
         rows.append({"robots": n, "setting": f"{field}={on} vs {off}",
                      f"{setting}_on_steps_per_s": float(np.median(rates[on])),

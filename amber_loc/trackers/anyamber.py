@@ -433,11 +433,10 @@ class AnyAmberTracker(PGOTracker):
                 "ms": dict(self.timings)}
         return self._starts.update(frame, truth, Estimate(frame.time, refs.copy(), *res, info))
 
-    def _sibling(self, rank: int) -> AnyAmberTracker:
-        """A start hypothesis (:mod:`~.multistart`): this tracker, same model, but for
-        ``start_rank``."""
-        pgo = replace(self.aopt.pgo, start_rank=rank, start_hypotheses=1)
-        return AnyAmberTracker(self.model, replace(self.aopt, pgo=pgo), self.seed)
+    def _with_options(self, opt: PGOOptions) -> AnyAmberTracker:
+        """A new tracker with the same model and options but PGO options ``opt`` (a start
+        hypothesis: :meth:`~.pgo.PGOTracker._sibling`)."""
+        return AnyAmberTracker(self.model, replace(self.aopt, pgo=opt), self.seed)
 
 
 def _split(arrays: tuple[np.ndarray, ...], counts: list[int]) -> list[tuple[np.ndarray, ...]]:

@@ -35,6 +35,13 @@ class ViewJointCovariance:
         self.cov = np.zeros((views, 4 * robots, 4 * robots))
         self.expected: dict[int, np.ndarray] = {}  # per view: the marginals last written here
 
+    def adopt(self, other: ViewJointCovariance, v: int) -> None:
+        """View ``v``'s joint covariance and last-written marginals taken from ``other``."""
+        self.cov[v] = other.cov[v]
+        self.expected.pop(v, None)
+        if v in other.expected:
+            self.expected[v] = other.expected[v]
+
     def blocks(self, v: int) -> np.ndarray:
         """View ``v``'s covariance as (N, 4, N, 4) (a view of the state)."""
         n = self.cov.shape[1] // 4

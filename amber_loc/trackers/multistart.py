@@ -78,11 +78,15 @@ class StartHypotheses:
 
     def __init__(self, owner: PGOTracker) -> None:
         self.owner = owner
-        self.siblings: list[PGOTracker] = []
+        self._t_prev: float | None = None
+        self._begin([])
+
+    def _begin(self, siblings: list[PGOTracker]) -> None:
+        """Start a run with ``siblings`` (none: not running)."""
+        self.siblings = siblings
         self.chosen = np.zeros(0, np.int64)  # (V,) reported hypothesis per view (0: owner)
         self._missed = np.zeros((0, 0))  # (H, V) running mean of unexplained detections
         self._count = 0
-        self._t_prev: float | None = None
 
     @property
     def active(self) -> bool:
@@ -112,9 +116,7 @@ class StartHypotheses:
         """The owner's estimate ``est`` of ``frame``, its views replaced by the reported
         hypotheses' while they run."""
         if self._starts(frame):
-            self.siblings = []
-            if self._applies(frame):
-                self._begin()
+            self._begin(self._make_siblings() if self._applies(frame) else [])
         self._t_prev = frame.time
         if not self.active:
             return est
@@ -129,14 +131,8 @@ class StartHypotheses:
             self._collapse()
         return Estimate(est.time, est.refs.copy(), poses, cov, valid, info)
 
-    def _begin(self) -> None:
-        h = self.owner.opt.start_hypotheses
-        self.siblings = [self.owner._sibling(rank) for rank in range(1, h)]
-        for s in self.siblings:
-            s.reset()
-        self.chosen = np.zeros(0, np.int64)
-        self._missed = np.zeros((0, 0))
-        self._count = 0
+    def _make_siblings(self) -> list[PGOTracker]:
+        return [self.owner._sibling(rank) for rank in range(1, self.owner.opt.start_hypotheses)]
 
     def _scores(self, frame: MeasurementFrame) -> np.ndarray:
         """(H, V) running cost + ``start_weight`` x running unexplained detections (inf:

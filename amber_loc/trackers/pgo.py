@@ -382,7 +382,10 @@ class PGOTracker:
 
     def _sibling(self, rank: int) -> PGOTracker:
         """A start hypothesis (:mod:`~.multistart`): this tracker but for ``start_rank``."""
-        opt = replace(self.opt, start_rank=rank, start_hypotheses=1)
+        return self._with_options(replace(self.opt, start_rank=rank, start_hypotheses=1))
+
+    def _with_options(self, opt: PGOOptions) -> PGOTracker:
+        """A new tracker like this one (its class, seed and networks) with PGO options ``opt``."""
         return PGOTracker(opt, self.seed, self.matcher_net)
 
     def _views(self, frame: MeasurementFrame) -> np.ndarray:
@@ -902,15 +905,11 @@ class PGOTracker:
             mine.pop(v, None)
             if v in theirs:
                 mine[v] = theirs[v]
-        for name in ("turn", "count", "seen"):
-            getattr(self._revotes, name)[v] = getattr(other._revotes, name)[v]
+        self._revotes.adopt(other._revotes, v)
         if (self._joint is None) != (other._joint is None):
             raise ValueError("adopt_view: one tracker keeps joint covariances, the other not")
         if self._joint is not None and other._joint is not None:
-            self._joint.cov[v] = other._joint.cov[v]
-            self._joint.expected.pop(v, None)
-            if v in other._joint.expected:
-                self._joint.expected[v] = other._joint.expected[v]
+            self._joint.adopt(other._joint, v)
 
     def _association(self, frame: MeasurementFrame, v: int, truth: GroundTruth | None,
                      ranged: np.ndarray | None = None) -> np.ndarray | None:

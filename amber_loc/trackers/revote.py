@@ -40,6 +40,10 @@ class PendingRevotes:
         self.seen = np.zeros((views, robots), np.int64)  # frame of the last proposal
         self.now = 0
 
+    def adopt(self, other: PendingRevotes, v: int) -> None:
+        """View ``v``'s pending proposals taken from ``other`` (same views, robots, frames)."""
+        self.turn[v], self.count[v], self.seen[v] = other.turn[v], other.count[v], other.seen[v]
+
     def tick(self) -> None:
         """A new frame."""
         self.now += 1
