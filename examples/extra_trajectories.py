@@ -43,13 +43,30 @@ def make(spec: str, scene: str, bias: float) -> Any:
     return get_tracker(name, **kw)
 
 
+def _segment_rmse(errs: list[Any], cuts: list[int], frames: int) -> dict[str, Any]:
+    """RMSE of the frames between consecutive ``cuts`` (0 and ``frames`` added), pooled over
+    trajectories."""
+    edges = sorted({0, frames, *[c for c in cuts if 0 < c < frames]})
+    segments = list(zip(edges[:-1], edges[1:]))
+
+    def pooled(a: int, b: int) -> float:
+        sq = sum(float(e.sq[a:b].sum()) for e in errs)
+        n = sum(int(e.count[a:b].sum()) for e in errs)
+        return float(np.sqrt(sq / max(n, 1)))
+    return {"segments": segments, "segment_rmse_m": [pooled(a, b) for a, b in segments]}
+
+
 def main(scenes: str = "lab-los,lab-nlos", count: int = 3, frames: int = 250,
          variants: str = "pgo;pgo:view_consensus=false:revote_margin=null",
          json_path: str | None = None, with_test: bool = False,
-         skip: int = 0) -> list[dict[str, Any]]:
+         skip: int = 0, split: str = "") -> list[dict[str, Any]]:
     """Every variant on ``count`` extra trajectories of each scene (with ``with_test``, the
     scene's test trajectory, its first ``frames`` frames, comes first in ``rmse_m``); ``skip``
-    leaves out the first ``skip`` extra trajectories (a held-out set: ``--skip 12``)."""
+    leaves out the first ``skip`` extra trajectories (a held-out set: ``--skip 12``);
+    ``split`` (frame numbers, ``"30,60"``) adds the RMSE of each segment of frames between
+    them (``[0, 30)``, ``[30, 60)``, ``[60, frames)``), pooled over the trajectories
+    (``segments``, ``segment_rmse_m``)."""
+    cuts = [int(c) for c in split.split(",") if c.strip()]
     from amber_loc.evaluate import frame_errors, run_tracker
     from amber_loc.suite import calibrate, scene_case
     torch.set_num_threads(1)
@@ -59,12 +76,19 @@ def main(scenes: str = "lab-los,lab-nlos", count: int = 3, frames: int = 250,
         seqs = ([case.test] if with_test else []) + trajectories(scene, count, frames, skip)
         bias = calibrate(case.finetune).bias
         for spec in [v.strip() for v in variants.split(";") if v.strip()]:
-            rmse = [frame_errors(run_tracker(make(spec, scene, bias), s), s).rmse for s in seqs]
-            rows.append({"scene": scene, "variant": spec, "rmse_m": rmse,
-                         "mean_rmse_m": float(np.mean(rmse)), "frames": frames,
-                         "with_test": with_test, "skip": skip})
+            errs = [frame_errors(run_tracker(make(spec, scene, bias), s), s) for s in seqs]
+            rmse = [e.rmse for e in errs]
+            row = {"scene": scene, "variant": spec, "rmse_m": rmse,
+                   "mean_rmse_m": float(np.mean(rmse)), "frames": frames,
+                   "with_test": with_test, "skip": skip}
+            if cuts:
+                row.update(_segment_rmse(errs, cuts, frames))
+            rows.append(row)
             print(f"{scene:10s} {spec:60s} mean {np.mean(rmse):.3f} m  "
-                  + " ".join(f"{r:.3f}" for r in rmse), flush=True)
+                  + " ".join(f"{r:.3f}" for r in rmse)
+                  + ("  segments " + " ".join(f"{a}-{b}: {r:.3f}" for (a, b), r in
+                                             zip(row["segments"], row["segment_rmse_m"]))
+                     if cuts else ""), flush=True)
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps({"results": rows}, indent=2) + "\n")
@@ -82,5 +106,8 @@ if __name__ == "__main__":
                     help="run the scene's test trajectory too (first in each row)")
     ap.add_argument("--skip", type=int, default=0,
                     help="leave out the first SKIP extra trajectories (held-out sets)")
+    ap.add_argument("--split", default="",
+                    help="frame numbers (30,60): also the RMSE of each segment between them, "
+                         "pooled over trajectories")
     a = ap.parse_args()
-    main(a.scenes, a.trajectories, a.frames, a.variants, a.json, a.with_test, a.skip)
+    main(a.scenes, a.trajectories, a.frames, a.variants, a.json, a.with_test, a.skip, a.split)

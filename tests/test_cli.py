@@ -83,6 +83,11 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     held = _load("extra_trajectories").main(scenes="square", count=1, frames=6, variants="pgo",
                                             skip=1)  # extra trajectory 2 only
     assert held[0]["skip"] == 1
+    cut = _load("extra_trajectories").main(scenes="square", count=2, frames=6, variants="pgo",
+                                           split="2,4")[0]
+    assert cut["segments"] == [(0, 2), (2, 4), (4, 6)]
+    whole = np.sqrt(np.mean(np.square(cut["segment_rmse_m"])))
+    assert np.isclose(whole, np.sqrt(np.mean(np.square(cut["rmse_m"]))), rtol=1e-9)
     both = _load("extra_trajectories").main(scenes="square", count=2, frames=6, variants="pgo")
     assert held[0]["rmse_m"] == both[0]["rmse_m"][1:]  # skip 1 = the second of two
     diag = _load("association_diagnostics")

@@ -5,9 +5,9 @@ reflection about its reference; the reference's own anonymous detections choose 
 (:func:`~.init.init_relative_poses`), and in a symmetric layout a wrong choice explains the
 first frames as well as the right one. A wrong start is then tracked for tens of frames, and
 those frames carry most of the error: on the lab scenes (PGO, test trajectory and four extra
-ones, 300 frames) the RMSE of frames 0-29 is 1.84 m on lab-los against 0.13 m after them, and
-with each view's layout aligned to the truth by a rotation/reflection about its reference the
-first 30 frames' error is 0.2-0.5 m: the shape is right, its orientation is not.
+ones, 300 frames, one start) the RMSE of frames 0-29 is 1.87 m on lab-los against 0.13 m after
+them, and the truth-chosen rotation/reflection of each start removes most of it (README,
+Table II baselines, "Session 14"): the shape is right, its orientation is not.
 
 :class:`StartHypotheses` (``PGOOptions.start_hypotheses`` H, on by default) runs H - 1
 sibling trackers beside the tracker that owns it, identical but for the start each single-tag
@@ -31,9 +31,10 @@ Pipeline per frame while they run (:meth:`StartHypotheses.update`):
    it is better by the margin;
 3. the estimate from the reported views; at frame ``start_frames``, the collapse.
 
-Measured (PGO, lab test trajectory + 4 extra, 300 frames; development runs, README for the
-held-out figures): lab-los 0.595 -> 0.376 m, lab-nlos 0.845 -> 0.477 m with 6 hypotheses; the
-cost alone as the score: 0.517 / 0.547.
+Measured (PGO, lab test trajectory + 4 extra, 300 frames, the development sample; README,
+Table II baselines "Sessions 15-16", for the commands and the held-out figures): lab-los
+0.595 -> 0.376 m, lab-nlos 0.845 -> 0.477 m with 6 hypotheses; the cost alone as the score
+(``start_weight=0``): 0.504 / 0.521.
 """
 
 from __future__ import annotations
