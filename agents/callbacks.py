@@ -7,6 +7,7 @@ the slot count SB3 sees is constant. :class:`ProgressCallback` writes ``curve.cs
 wall time, mean episode return, success rate, localization RMSE, robots) once per rollout and
 saves atomic checkpoints every ``checkpoint_every`` timesteps. :class:`CriticWarmupCallback`
 trains only the value function for the first timesteps of a run started from a saved policy.
+:class:`ValidationCallback` keeps the run's best policy by held-out validation episodes.
 """
 
 from __future__ import annotations
@@ -15,13 +16,17 @@ import csv
 import os
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-__all__ = ["CriticWarmupCallback", "CurriculumCallback", "ProgressCallback", "atomic_save"]
+from amber_env.atomic import atomic_write
+
+__all__ = ["CriticWarmupCallback", "CurriculumCallback", "ProgressCallback", "ValidationCallback",
+           "atomic_save"]
 
 
 def atomic_save(model: Any, path: str | Path) -> Path:
@@ -148,13 +153,57 @@ class ProgressCallback(BaseCallback):
             print("  ".join(f"{k}={v:.4g}" for k, v in row.items()), flush=True)
 
     def _write(self) -> None:
-        path = self.out_dir / "curve.csv"
-        tmp = path.with_suffix(".tmp")
-        with tmp.open("w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=self.FIELDS)
-            w.writeheader()
-            w.writerows(self.rows)
-        os.replace(tmp, path)
+        def write(tmp: Path) -> None:  # a unique temporary name: concurrent runs never collide
+            with tmp.open("w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=self.FIELDS)
+                w.writeheader()
+                w.writerows(self.rows)
+        atomic_write(self.out_dir / "curve.csv", write)
+
+
+class ValidationCallback(BaseCallback):
+    """Keep the best policy of a run by held-out validation (SB3's ``EvalCallback`` idea).
+
+    Every ``every`` timesteps while the curriculum is at its last stage (or always, without
+    one), ``validate(model)`` runs deterministic episodes and returns a summary row with
+    ``success_rate`` and ``return``; a row better than every earlier one (success first,
+    return on ties) saves the model atomically at ``path``. ``history`` lists every
+    validation (``timesteps``, ``success_rate``, ``return``, ``best``).
+    """
+
+    def __init__(self, validate: Callable[[Any], dict[str, Any]], every: int, path: str | Path,
+                 curriculum: CurriculumCallback | None = None, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if every < 1:
+            raise ValueError(f"ValidationCallback.every={every!r} must be >= 1 timestep")
+        self.validate, self.every, self.path = validate, every, Path(path)
+        self.curriculum = curriculum
+        self.history: list[dict[str, float]] = []
+        self.best: tuple[float, float] | None = None
+        self._next = every
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.num_timesteps < self._next:
+            return
+        self._next = (self.num_timesteps // self.every + 1) * self.every
+        cur = self.curriculum
+        if cur is not None and cur.stage + 1 < len(cur.stages):
+            return
+        row = self.validate(self.model)
+        key = (float(row["success_rate"]), float(row["return"]))
+        better = self.best is None or key > self.best
+        if better:
+            self.best = key
+            atomic_save(self.model, self.path)
+        self.history.append({"timesteps": float(self.num_timesteps), "success_rate": key[0],
+                             "return": key[1], "best": float(better)})
+        self.logger.record("validation/success_rate", key[0])
+        if self.verbose:
+            print(f"validation: {self.num_timesteps} steps, success {key[0]:.2f}, return "
+                  f"{key[1]:.1f}{' (best)' if better else ''}", flush=True)
 
 
 def value_parameter_names(policy: Any) -> set[str]:

@@ -32,7 +32,13 @@ class TrainConfig(Checked):
     of each curriculum stage (one entry: no curriculum); the policy sees ``slots`` agent slots
     throughout (copies x robots, padded dead slots), so ``slots`` must be at least the
     largest stage. ``neighbours`` is the padded neighbour-slot count the policy sees (the
-    env's ``task.neighbours``).
+    env's ``task.neighbours``). ``validate_every`` > 0 validates the policy every that many
+    timesteps at the last stage (``validate_episodes`` deterministic episodes of the
+    scenario's own length, seeds from ``validate_seed``, disjoint from ``amber evaluate``'s
+    1000..) and saves the best one at ``save_path``, the last one beside it as ``*_last.zip``
+    (:class:`~agents.callbacks.ValidationCallback`). ``bc_episodes`` > 0 first clones the
+    scripted controller into the policy (that many episodes per robot count, ``bc_epochs``
+    passes at ``bc_learning_rate``; :mod:`agents.bc`), after ``init_policy`` if one is set.
     """
 
     name: str = "run"
@@ -45,7 +51,7 @@ class TrainConfig(Checked):
     covariance_features: bool = False
     neighbours: int = num(4, 0, integer=True)
     seed: int = num(0, 0, integer=True)
-    total_timesteps: int = num(1_000_000, 1, integer=True)
+    total_timesteps: int = num(1_000_000, 0, integer=True)
     learning_rate: float = num(3e-4, 0.0, lo_open=True, finite=True)
     n_steps: int = num(128, 1, integer=True)
     batch_size: int = num(1024, 1, integer=True)
@@ -66,6 +72,12 @@ class TrainConfig(Checked):
     save_path: str | None = None
     init_policy: str | None = None
     critic_warmup: int = num(0, 0, integer=True)
+    validate_every: int = num(0, 0, integer=True)
+    validate_episodes: int = num(10, 1, integer=True)
+    validate_seed: int = num(5000, 0, integer=True)
+    bc_episodes: int = num(0, 0, integer=True)
+    bc_epochs: int = num(30, 1, integer=True)
+    bc_learning_rate: float = num(1e-3, 0.0, lo_open=True, finite=True)
 
     def _check(self) -> None:
         try:

@@ -36,7 +36,7 @@ from .vec_env import pad_observations
 
 __all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
            "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner", "ScriptedRunner",
-           "parse_env_overrides"]
+           "parse_env_overrides", "validate"]
 
 DEFAULT_POLICY = str(Path(__file__).resolve().parent / "checkpoints" / "formation_oracle.zip")
 Z95 = 1.959963984540054
@@ -96,6 +96,16 @@ class PolicyRunner:
         self.k_max, self.cov = int(fe.k), bool(fe.cov)
         side = self.path.with_suffix(".json")
         self.meta = json.loads(side.read_text()) if side.exists() else {}
+
+    @classmethod
+    def from_model(cls, model: Any, meta: dict[str, Any], name: str = "training") -> PolicyRunner:
+        """A runner over an in-memory PPO model (a training run's validation); ``meta`` as
+        in a checkpoint's sidecar (``{"config": TrainConfig.to_dict()}``)."""
+        runner = cls.__new__(cls)
+        fe: Any = model.policy.features_extractor
+        runner.path, runner.model, runner.meta = Path(name), model, meta
+        runner.k_max, runner.cov = int(fe.k), bool(fe.cov)
+        return runner
 
     def env_overrides(self) -> dict[str, Any]:
         """The training config's env overrides without ``max_steps``."""
@@ -173,7 +183,13 @@ def parse_env_overrides(items: list[str]) -> dict[str, Any]:
 def _make_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int, spec: str,
               seed: int, max_steps: int | None,
               env: dict[str, Any] | None = None) -> LocalizationWrapper:
-    name, kw = parse_tracker(spec)
+    return _make_tracker_env(runner, scenario, robots, *parse_tracker(spec), seed, max_steps,
+                             env)
+
+
+def _make_tracker_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int,
+                      name: str, kw: dict[str, Any], seed: int, max_steps: int | None,
+                      env: dict[str, Any] | None = None) -> LocalizationWrapper:
     env_kw = runner.env_overrides()
     task = dict(env_kw.pop("task", {}) or {})
     task["neighbours"] = runner.k_max
@@ -195,6 +211,17 @@ def _summarize(runner: PolicyRunner | ScriptedRunner, spec: str, robots: int,
         m, lo, hi = mean_interval(np.array([r[key] for r in rows]))
         out[key], out[f"{key}_ci95"] = m, [lo, hi]
     return out
+
+
+def validate(runner: PolicyRunner, scenario: str, robots: int, tracker: str,
+             tracker_kwargs: dict[str, Any], episodes: int, seed: int) -> dict[str, Any]:
+    """``episodes`` episodes (seeds ``seed ..``) of an in-memory policy with one tracker, in
+    the scenario's own length with the runner's training env overrides; the summary row of
+    :func:`evaluate` (``success_rate``, ``return``, ...)."""
+    wrapped = _make_tracker_env(runner, scenario, robots, tracker, dict(tracker_kwargs), seed,
+                                None)
+    rows = [run_episode(runner, wrapped, seed + e) for e in range(episodes)]
+    return _summarize(runner, tracker, robots, rows)
 
 
 def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,

@@ -6,7 +6,11 @@ envs carry the configured tracker in the loop (:class:`amber_loc.wrappers.Locali
 Seeding goes through ``PPO(seed=...)``, which seeds torch and calls ``SwarmVecEnv.seed``. Logs
 go to ``<out_dir>/<name>/`` (TensorBoard when installed, CSV always, plus ``curve.csv``); the
 final model is saved atomically to ``save_path`` (default ``<out_dir>/<name>/final.zip``) with a
-``.json`` sidecar (config, wall time, last curve row).
+``.json`` sidecar (config, wall time, last curve row). With ``validate_every`` the model at
+``save_path`` is the run's best by validation (the sidecar lists every validation) and the
+last one is saved beside it as ``<stem>_last.zip``; :class:`TrainResult` ``model`` is the last.
+With ``bc_episodes`` the policy first clones the scripted controller (:mod:`agents.bc`; the
+sidecar's ``bc`` entry has its samples and per-epoch loss).
 """
 
 from __future__ import annotations
@@ -28,8 +32,16 @@ from amber_env import swarm_v0
 from amber_env.atomic import atomic_write_text
 from amber_loc.wrappers import LocalizationWrapper
 
-from .callbacks import CriticWarmupCallback, CurriculumCallback, ProgressCallback, atomic_save
+from .bc import clone
+from .callbacks import (
+    CriticWarmupCallback,
+    CurriculumCallback,
+    ProgressCallback,
+    ValidationCallback,
+    atomic_save,
+)
 from .config import TrainConfig
+from .evaluate import PolicyRunner, validate
 from .policy import NeighbourSetExtractor
 from .vec_env import SwarmVecEnv
 
@@ -81,6 +93,20 @@ def make_model(cfg: TrainConfig, venv: SwarmVecEnv | VecNormalize) -> PPO:
                policy_kwargs=policy_kwargs, seed=cfg.seed, device="cpu", verbose=0)
 
 
+def _validation(cfg: TrainConfig, path: Path, curriculum: CurriculumCallback,
+                verbose: int) -> ValidationCallback | None:
+    """The config's :class:`ValidationCallback` (``None`` with ``validate_every: 0``)."""
+    if not cfg.validate_every:
+        return None
+    meta = {"config": cfg.to_dict()}
+
+    def run(model: Any) -> dict[str, Any]:
+        return validate(PolicyRunner.from_model(model, meta), cfg.scenario, max(cfg.robots),
+                        cfg.tracker, cfg.tracker_kwargs, cfg.validate_episodes,
+                        cfg.validate_seed)
+    return ValidationCallback(run, cfg.validate_every, path, curriculum, verbose=verbose)
+
+
 def _logger(run_dir: Path):
     formats = ["csv"] + (["tensorboard"] if importlib.util.find_spec("tensorboard") else [])
     return configure(str(run_dir / "sb3"), formats)
@@ -96,18 +122,34 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
         if not Path(cfg.init_policy).exists():
             raise ValueError(f"TrainConfig.init_policy={cfg.init_policy!r} does not exist")
         model.set_parameters(cfg.init_policy, exact_match=True, device="cpu")
+    bc = clone(model, cfg) if cfg.bc_episodes else None
     model.set_logger(_logger(run_dir))
     progress = ProgressCallback(run_dir, cfg.checkpoint_every, verbose=verbose)
     curriculum = CurriculumCallback(cfg.robots, cfg.curriculum_threshold,
                                     cfg.curriculum_window, verbose=verbose)
     warmup = CriticWarmupCallback(cfg.critic_warmup, verbose=verbose)
+    callbacks: list[Any] = [warmup, curriculum, progress]
+    path = Path(cfg.save_path or run_dir / "final.zip").with_suffix(".zip")
+    validation = _validation(cfg, path, curriculum, verbose)
+    if validation is not None:
+        callbacks.append(validation)
     t0 = time.perf_counter()
-    model.learn(cfg.total_timesteps, callback=CallbackList([warmup, curriculum, progress]))
+    model.learn(cfg.total_timesteps, callback=CallbackList(callbacks))
     wall = time.perf_counter() - t0
-    path = atomic_save(model, cfg.save_path or run_dir / "final.zip")
-    meta = {"config": cfg.to_dict(), "wall_s": wall, "timesteps": int(model.num_timesteps),
-            "last": progress.rows[-1] if progress.rows else {},
-            "stages": curriculum.history}
+    meta: dict[str, Any] = {"config": cfg.to_dict(), "wall_s": wall,
+                            "timesteps": int(model.num_timesteps),
+                            "last": progress.rows[-1] if progress.rows else {},
+                            "stages": curriculum.history}
+    if bc is not None:
+        meta["bc"] = bc
+    if validation is not None:
+        last = atomic_save(model, path.with_name(f"{path.stem}_last.zip"))
+        meta["validation"] = validation.history
+        meta["last_path"] = str(last)
+        if validation.best is None:  # never validated (last stage not reached): the last one
+            atomic_save(model, path)
+    else:
+        atomic_save(model, path)
     atomic_write_text(path.with_suffix(".json"), json.dumps(meta, indent=2) + "\n")
     venv.close()
     return TrainResult(model, path, wall, progress.rows, curriculum.history)

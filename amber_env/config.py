@@ -200,6 +200,7 @@ class TaskConfig(Checked):
     leader_speed: float = num(0.3, 0.0, 20.0)
     leader_turn: float = num(0.15, 0.0, 20.0)
     feasible_turns: bool = False
+    slot_velocity: bool = False
     tolerance: float = num(0.3, 0.0, 50.0, lo_open=True)
     goal_margin: float = num(1.0, 0.0, 50.0)
     collision_penalty: float = num(0.5, 0.0, 100.0)

@@ -1,8 +1,9 @@
 """Scripted controllers that act on observations only (so they run on any belief).
 
 :func:`scripted_actions` steers each robot to the target in its observation (``target`` block)
-with neighbour repulsion, and the formation leader tracks its commanded velocity. Used by the
-demo, the tests and as a non-learned baseline controller.
+with neighbour repulsion, plus a formation follower's slot velocity where its ``extra`` block
+carries one (``task.slot_velocity``), and the formation leader tracks its commanded velocity.
+Used by the demo, the tests and as a non-learned baseline controller.
 """
 
 from __future__ import annotations
@@ -38,14 +39,19 @@ def scripted_actions(cfg: EnvConfig, obs: dict[str, np.ndarray], gain: float = 1
     goal = x[:, _T0:_T0 + 2] * gain + 2.0 * _repulsion(x, 4.0 * r.radius)
     leader = x[:, _E0] > 0.5
     acts = np.zeros((len(agents), 2 if r.drive == "unicycle" else 3))
+    vel = 2.5 * goal
+    ff = ~leader & np.any(x[:, _E0 + 1:_E0 + 3] != 0.0, 1)  # formation slot_velocity
+    vel[ff] += x[ff, _E0 + 1:_E0 + 3]
     heading = np.arctan2(goal[:, 1], goal[:, 0])
-    dist = np.hypot(goal[:, 0], goal[:, 1])
+    speed = 2.5 * np.hypot(goal[:, 0], goal[:, 1])
+    heading[ff] = np.arctan2(vel[ff, 1], vel[ff, 0])
+    speed[ff] = np.hypot(vel[ff, 0], vel[ff, 1])
     if r.drive == "unicycle":
-        acts[:, 0] = np.clip(2.5 * dist * np.cos(heading) / r.max_speed, -1, 1)
+        acts[:, 0] = np.clip(speed * np.cos(heading) / r.max_speed, -1, 1)
         acts[:, 1] = np.clip(2.0 * heading / r.max_yaw_rate, -1, 1)
         acts[:, 0] *= np.abs(heading) < 2.0  # turn on the spot when the target is behind
     else:
-        acts[:, :2] = np.clip(2.5 * goal / r.max_speed, -1, 1)
+        acts[:, :2] = np.clip(vel / r.max_speed, -1, 1)
         acts[:, 2] = np.clip(heading / r.max_yaw_rate, -1, 1)
     if leader.any():
         v, w = x[leader, _E0 + 1], x[leader, _E0 + 2]

@@ -56,6 +56,8 @@ Seeding
 Version history
     * v0: initial release. Added since, defaults unchanged (same episodes under a seed):
       ``task.feasible_turns`` (formation leader turns bounded by the farthest slot's speed);
+      ``task.slot_velocity`` (formation followers' ``extra`` block carries their slot's
+      velocity from the leader's broadcast command);
       ``SensorLayout.camera_fov_deg`` / ``camera_range`` (the camera's calibration in every
       ``MeasurementFrame``, None without a camera).
 """

@@ -11,15 +11,19 @@ from stable_baselines3 import PPO
 from agents.callbacks import (
     CriticWarmupCallback,
     CurriculumCallback,
+    ProgressCallback,
+    ValidationCallback,
     atomic_save,
     value_parameter_names,
 )
 from agents.config import CONFIG_DIR, TrainConfig, load_train_config
 from agents.evaluate import (
+    PolicyRunner,
     evaluate,
     mean_interval,
     parse_env_overrides,
     parse_tracker,
+    validate,
     wilson_interval,
 )
 from agents.policy import NeighbourSetExtractor
@@ -241,3 +245,75 @@ def test_evaluate_env_overrides_reach_the_env(tmp_path):
                      "1", "--robots", "2", "--max-steps", "5", "--env",
                      "task.feasible_turns=true", "--json", str(out), "--quiet"]) == 0
     assert json.loads(out.read_text())["env_overrides"] == {"task.feasible_turns": True}
+
+
+def test_progress_curve_write_is_atomic_under_a_concurrent_run(tmp_path):
+    """Two runs of one config share ``out_dir``: a fixed temporary name (``curve.tmp``) let
+    one run's rename pull the file from under the other (session 17); now each write uses
+    its own temporary file and leaves none behind."""
+    cb = ProgressCallback(tmp_path)
+    (tmp_path / "curve.tmp").mkdir()  # another run's temporary file in the way
+    cb.rows = [dict.fromkeys(ProgressCallback.FIELDS, 1.0)]
+    cb._write()
+    cb.rows.append(dict.fromkeys(ProgressCallback.FIELDS, 2.0))
+    cb._write()
+    lines = (tmp_path / "curve.csv").read_text().splitlines()
+    assert lines[0].split(",") == list(ProgressCallback.FIELDS) and len(lines) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["curve.csv", "curve.tmp"]
+
+
+def test_validation_keeps_the_best_policy(tmp_path):
+    """Success first, return on ties; only a better row saves, and what it saves is the
+    policy that was validated."""
+    cfg = _tiny(tmp_path, total_timesteps=256 * 5)
+    model = make_model(cfg, make_vec_env(cfg))
+    scores = iter([(0.2, -5.0), (0.5, -9.0), (0.5, -4.0), (0.1, 0.0), (0.5, -4.0)])
+    seen = []
+
+    def fake(m):
+        seen.append(_params(m))
+        s, r = next(scores)
+        return {"success_rate": s, "return": r}
+    cb = ValidationCallback(fake, every=256, path=tmp_path / "best.zip")
+    model.learn(256 * 5, callback=cb)
+    assert [h["best"] for h in cb.history] == [1.0, 1.0, 1.0, 0.0, 0.0]
+    saved = PPO.load(tmp_path / "best.zip", device="cpu").policy.state_dict()
+    assert all(torch.equal(saved[k], seen[2][k]) for k in saved)
+    assert not all(torch.equal(seen[2][k], seen[4][k]) for k in saved)  # training went on
+    with pytest.raises(ValueError, match="every=0"):
+        ValidationCallback(fake, every=0, path=tmp_path / "x.zip")
+
+
+def test_train_with_validation_saves_best_and_last(tmp_path):
+    cfg = _tiny(tmp_path, total_timesteps=1024, validate_every=512, validate_episodes=1,
+                validate_seed=7)
+    res = train(cfg, verbose=0)
+    meta = json.loads((tmp_path / "m.json").read_text())
+    hist = meta["validation"]
+    assert [h["timesteps"] for h in hist] == [512.0, 1024.0]
+    assert (tmp_path / "m_last.zip").exists() and res.path == tmp_path / "m.zip"
+    best = max(hist, key=lambda h: (h["success_rate"], h["return"]))
+    again = validate(PolicyRunner(res.path), cfg.scenario, 2, "oracle", {}, 1, 7)
+    assert again["return"] == pytest.approx(best["return"], rel=1e-6)
+    assert again["success_rate"] == best["success_rate"]
+
+
+def test_behaviour_cloning_fits_the_scripted_controller(tmp_path):
+    """``bc_episodes``: the cloned policy's deterministic actions are much closer to the
+    scripted controller's on episodes it did not see (another seed) than the fresh policy's."""
+    from agents.bc import clone, scripted_dataset
+    cfg = _tiny(tmp_path, bc_episodes=3, bc_epochs=20, total_timesteps=256)
+    x, y = scripted_dataset(_tiny(tmp_path, seed=9), 2)
+    assert x.shape == (len(y), obs_dim(cfg.neighbours, False)) and len(y) == 2 * 40 * 2
+    model = make_model(cfg, make_vec_env(cfg))
+
+    def error():
+        with torch.no_grad():
+            act = model.policy.get_distribution(torch.from_numpy(x)).distribution.mean
+        return float(torch.mean((act - torch.from_numpy(y)) ** 2))
+    before = error()
+    info = clone(model, cfg)
+    assert info["samples"] == 3 * 40 * 2 and info["loss"][-1] < 0.5 * info["loss"][0]
+    assert error() < 0.3 * before, (before, error())
+    res = train(cfg, verbose=0)  # through train(): the sidecar records it
+    assert json.loads(res.path.with_suffix(".json").read_text())["bc"]["samples"] == 240

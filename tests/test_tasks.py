@@ -119,3 +119,52 @@ def test_feasible_turns_needs_a_leader_slower_than_the_robots():
     with pytest.raises(ValueError, match="leader_speed"):
         swarm_v0.parallel_env("cluttered_hall", task={"feasible_turns": True,
                                                       "leader_speed": 1.0})
+
+
+@pytest.mark.parametrize("shape", ["grid", "wedge"])
+def test_slot_velocity_is_the_slots_motion_under_the_command(shape):
+    """``task.slot_velocity``: a follower's extra block is d/dt of its slot (leader moved by
+    its command (v, w)), in the follower's body frame; off by default (zeros)."""
+    kw = {"num_robots": 6, "max_steps": 50, "task": {"shape": shape, "slot_velocity": True}}
+    env = swarm_v0.parallel_env("cluttered_lab", **kw)
+    obs, _ = env.reset(seed=2)
+    for _ in range(5):
+        obs, *_ = env.step(scripted_actions(env.unwrapped.cfg, obs))
+    u = env.unwrapped
+    s, (v, w) = u.world.state(), u.task.cmd
+    p, yaw, dt = s.position[:1, :2], s.yaw[:1], 1e-6
+
+    def slots(p, yaw):
+        return u.task.slot_world(np.concatenate([p, np.zeros((1, 1))], 1), yaw)
+    step = p + v * dt * np.stack([np.cos(yaw), np.sin(yaw)], 1)
+    vel = (slots(step, yaw + w * dt) - slots(p, yaw)) / dt
+    c, si = np.cos(s.yaw), np.sin(s.yaw)
+    body = np.stack([c * vel[:, 0] + si * vel[:, 1], c * vel[:, 1] - si * vel[:, 0]], 1)
+    x = np.stack([obs[a] for a in env.agents])
+    extra = x[:, 13:16]
+    np.testing.assert_allclose(extra[1:, 1:], body[1:], atol=1e-4)
+    assert extra[1:, 0].tolist() == [0.0] * 5 and np.abs(extra[1:, 1:]).max() > 0.05
+    np.testing.assert_allclose(extra[0], [1.0, v, w], atol=1e-6)  # the leader's command
+    off = swarm_v0.parallel_env("cluttered_lab", num_robots=6, task={"shape": shape})
+    obs, _ = off.reset(seed=2)
+    assert not np.stack([obs[a] for a in off.agents])[1:, 13:16].any()
+
+
+def test_slot_velocity_feed_forward_lets_the_scripted_grid_hold_its_slots():
+    """With its slot's velocity the scripted follower stops lagging a turning formation:
+    mean slot error over the last 100 of 200 steps (8 robots, grid, no boxes) 0.16-0.20 m
+    without, 0.02-0.04 m with it (seeds 0-2)."""
+    def tail_error(ff, seed):
+        env = swarm_v0.parallel_env("cluttered_lab", num_robots=8, max_steps=200,
+                                    task={"shape": "grid", "feasible_turns": True,
+                                          "slot_velocity": ff},
+                                    world={"random_obstacles": 0})
+        obs, _ = env.reset(seed=seed)
+        err = []
+        while env.agents:
+            obs, _, _, _, infos = env.step(scripted_actions(env.unwrapped.cfg, obs))
+            err.append(next(iter(infos.values()))["formation_error"])
+        return float(np.mean(err[100:]))
+    for seed in range(3):
+        without, with_ff = tail_error(False, seed), tail_error(True, seed)
+        assert with_ff < 0.5 * without and with_ff < 0.08, (seed, without, with_ff)

@@ -12,7 +12,11 @@ error below ``tolerance``. The episode never terminates early (it truncates at `
 Metric ``formation_error`` (m).
 
 Observation extras: (is_leader, commanded forward speed, commanded turn rate) for the leader,
-(0, 0, 0) for followers. The ``own`` block is the agent's pose in the leader's frame.
+(0, 0, 0) for followers; with ``slot_velocity`` a follower's is (0, vx, vy), its slot's
+velocity in its own body frame (m/s), from the leader's broadcast command (v, w) and the
+observer's belief of the leader's yaw and its own: ``R(yaw_L) [v, 0] + w R(yaw_L) perp(s_i)``
+(the feed-forward a follower of a turning formation needs; a real leader radios its command).
+The ``own`` block is the agent's pose in the leader's frame.
 """
 
 from __future__ import annotations
@@ -129,8 +133,20 @@ class FormationTask(Task):
         goal = np.concatenate([slot, own_p[:, 2:]], 1)
         target = self.target_block(goal, own_p, own_y)
         extra = np.zeros((n, 3))
+        if self.cfg.task.slot_velocity:
+            extra[:, 1:] = self.slot_velocity(lead_y, own_y)
         extra[0] = (1.0, self.cmd[0], self.cmd[1])
         return own, target, extra
+
+    def slot_velocity(self, lead_yaw: np.ndarray, own_yaw: np.ndarray) -> np.ndarray:
+        """(N, 2) velocity of robot i's slot in its body frame under the current command,
+        with the leader's yaw ``lead_yaw[i]`` and its own ``own_yaw[i]`` as robot i believes."""
+        v, w = self.cmd
+        arm = np.einsum("nij,nj->ni", rot2(lead_yaw), self.slots)  # leader -> slot, world
+        fwd = np.stack([np.cos(lead_yaw), np.sin(lead_yaw)], 1)
+        vel = v * fwd + w * np.stack([-arm[:, 1], arm[:, 0]], 1)
+        vel3 = np.concatenate([vel, np.zeros((len(vel), 1))], 1)
+        return world_to_body(vel3, own_yaw)[:, :2]
 
     def render_targets(self, state: WorldState) -> np.ndarray:
         return self.slot_world(state.position, state.yaw)
