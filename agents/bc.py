@@ -17,6 +17,7 @@ Shapes: observations (M, obs_dim(neighbours)), actions (M, action_dim), M = samp
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -30,10 +31,10 @@ from .vec_env import pad_observations
 __all__ = ["scripted_dataset", "clone"]
 
 
-def scripted_dataset(cfg: TrainConfig, episodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """(observations, actions) of the scripted controller; see the module doc."""
-    from .train import make_env_fn  # train imports this module
-    make = make_env_fn(cfg)
+def scripted_dataset(cfg: TrainConfig, make: Callable[[int], Any],
+                     episodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(observations, actions) of the scripted controller on ``make(robots)`` envs (the
+    config's :func:`~agents.train.make_env_fn`); see the module doc."""
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
     for n in sorted(set(cfg.robots)):
@@ -52,11 +53,11 @@ def scripted_dataset(cfg: TrainConfig, episodes: int) -> tuple[np.ndarray, np.nd
     return (np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32))
 
 
-def clone(model: Any, cfg: TrainConfig) -> dict[str, Any]:
-    """Fit ``model.policy``'s mean action to the scripted controller; returns
-    ``{"samples", "epochs", "loss" (per epoch), "wall_s"}``."""
+def clone(model: Any, cfg: TrainConfig, make: Callable[[int], Any]) -> dict[str, Any]:
+    """Fit ``model.policy``'s mean action to the scripted controller on ``make(robots)``
+    envs; returns ``{"samples", "epochs", "loss" (per epoch), "wall_s"}``."""
     t0 = time.perf_counter()
-    x_np, y_np = scripted_dataset(cfg, cfg.bc_episodes)
+    x_np, y_np = scripted_dataset(cfg, make, cfg.bc_episodes)
     x, y = torch.from_numpy(x_np), torch.from_numpy(y_np)
     policy = model.policy
     policy.set_training_mode(True)

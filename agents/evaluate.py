@@ -91,20 +91,22 @@ class PolicyRunner:
         self.path = Path(path)
         if not self.path.exists():
             raise ValueError(f"policy checkpoint {str(path)!r} does not exist")
-        self.model = PPO.load(self.path, device="cpu")
-        fe: Any = self.model.policy.features_extractor
-        self.k_max, self.cov = int(fe.k), bool(fe.cov)
         side = self.path.with_suffix(".json")
-        self.meta = json.loads(side.read_text()) if side.exists() else {}
+        self._bind(PPO.load(self.path, device="cpu"),
+                   json.loads(side.read_text()) if side.exists() else {})
+
+    def _bind(self, model: Any, meta: dict[str, Any]) -> None:
+        self.model, self.meta = model, meta
+        fe: Any = model.policy.features_extractor
+        self.k_max, self.cov = int(fe.k), bool(fe.cov)
 
     @classmethod
     def from_model(cls, model: Any, meta: dict[str, Any], name: str = "training") -> PolicyRunner:
         """A runner over an in-memory PPO model (a training run's validation); ``meta`` as
         in a checkpoint's sidecar (``{"config": TrainConfig.to_dict()}``)."""
         runner = cls.__new__(cls)
-        fe: Any = model.policy.features_extractor
-        runner.path, runner.model, runner.meta = Path(name), model, meta
-        runner.k_max, runner.cov = int(fe.k), bool(fe.cov)
+        runner.path = Path(name)
+        runner._bind(model, meta)
         return runner
 
     def env_overrides(self) -> dict[str, Any]:
@@ -220,8 +222,14 @@ def validate(runner: PolicyRunner, scenario: str, robots: int, tracker: str,
     :func:`evaluate` (``success_rate``, ``return``, ...)."""
     wrapped = _make_tracker_env(runner, scenario, robots, tracker, dict(tracker_kwargs), seed,
                                 None)
+    return _run(runner, wrapped, tracker, robots, episodes, seed)
+
+
+def _run(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper, spec: str,
+         robots: int, episodes: int, seed: int) -> dict[str, Any]:
+    """Episodes ``seed .. seed + episodes - 1`` on ``wrapped``, summarized."""
     rows = [run_episode(runner, wrapped, seed + e) for e in range(episodes)]
-    return _summarize(runner, tracker, robots, rows)
+    return _summarize(runner, spec, robots, rows)
 
 
 def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
@@ -241,9 +249,8 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
     for n in robots or [4]:
         for spec in trackers:
             t0 = time.perf_counter()
-            wrapped = _make_env(runner, scenario, n, spec, seed, max_steps, env)
-            rows = [run_episode(runner, wrapped, seed + e) for e in range(episodes)]
-            res = _summarize(runner, spec, n, rows)
+            res = _run(runner, _make_env(runner, scenario, n, spec, seed, max_steps, env), spec,
+                       n, episodes, seed)
             res["wall_s"] = time.perf_counter() - t0
             results.append(res)
             if progress:

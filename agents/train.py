@@ -122,7 +122,7 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
         if not Path(cfg.init_policy).exists():
             raise ValueError(f"TrainConfig.init_policy={cfg.init_policy!r} does not exist")
         model.set_parameters(cfg.init_policy, exact_match=True, device="cpu")
-    bc = clone(model, cfg) if cfg.bc_episodes else None
+    bc = clone(model, cfg, make_env_fn(cfg)) if cfg.bc_episodes else None
     model.set_logger(_logger(run_dir))
     progress = ProgressCallback(run_dir, cfg.checkpoint_every, verbose=verbose)
     curriculum = CurriculumCallback(cfg.robots, cfg.curriculum_threshold,
@@ -142,14 +142,11 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
                             "stages": curriculum.history}
     if bc is not None:
         meta["bc"] = bc
+    if validation is None or validation.best is None:  # (never validated: the last one)
+        atomic_save(model, path)
     if validation is not None:
         last = atomic_save(model, path.with_name(f"{path.stem}_last.zip"))
-        meta["validation"] = validation.history
-        meta["last_path"] = str(last)
-        if validation.best is None:  # never validated (last stage not reached): the last one
-            atomic_save(model, path)
-    else:
-        atomic_save(model, path)
+        meta["validation"], meta["last_path"] = validation.history, str(last)
     atomic_write_text(path.with_suffix(".json"), json.dumps(meta, indent=2) + "\n")
     venv.close()
     return TrainResult(model, path, wall, progress.rows, curriculum.history)

@@ -303,7 +303,8 @@ def test_behaviour_cloning_fits_the_scripted_controller(tmp_path):
     scripted controller's on episodes it did not see (another seed) than the fresh policy's."""
     from agents.bc import clone, scripted_dataset
     cfg = _tiny(tmp_path, bc_episodes=3, bc_epochs=20, total_timesteps=256)
-    x, y = scripted_dataset(_tiny(tmp_path, seed=9), 2)
+    held_out = _tiny(tmp_path, seed=9)
+    x, y = scripted_dataset(held_out, make_env_fn(held_out), 2)
     assert x.shape == (len(y), obs_dim(cfg.neighbours, False)) and len(y) == 2 * 40 * 2
     model = make_model(cfg, make_vec_env(cfg))
 
@@ -312,7 +313,7 @@ def test_behaviour_cloning_fits_the_scripted_controller(tmp_path):
             act = model.policy.get_distribution(torch.from_numpy(x)).distribution.mean
         return float(torch.mean((act - torch.from_numpy(y)) ** 2))
     before = error()
-    info = clone(model, cfg)
+    info = clone(model, cfg, make_env_fn(cfg))
     assert info["samples"] == 3 * 40 * 2 and info["loss"][-1] < 0.5 * info["loss"][0]
     assert error() < 0.3 * before, (before, error())
     res = train(cfg, verbose=0)  # through train(): the sidecar records it

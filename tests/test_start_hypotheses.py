@@ -174,3 +174,18 @@ def test_update_many_runs_start_hypotheses_like_one_by_one(lab_seq, torch_one_th
         for w, g in zip(want, update_many(batched, frames)):
             np.testing.assert_allclose(g.poses, w.poses, atol=1e-6)
             assert ("start_hypotheses" in g.info) == (t < 6)
+
+
+def test_associate_nearest_of_one_observer_is_its_row(lab_seq):
+    """``observer=`` (the hypotheses' score asks for the reference's row only) computes the
+    same row as the full association, on true and on perturbed poses."""
+    from amber_loc.trackers.pgo import associate_nearest
+    rng = np.random.default_rng(0)
+    for t in range(0, 45, 5):
+        frame, truth = lab_seq.frame(t), lab_seq.truth(t)
+        poses = np.column_stack([truth.position, truth.yaw])
+        for p in (poses, poses + rng.normal(0.0, 0.2, poses.shape)):
+            full = associate_nearest(frame, p, 0.99)
+            for o in range(full.shape[0]):
+                np.testing.assert_array_equal(associate_nearest(frame, p, 0.99, observer=o),
+                                              full[o])

@@ -144,7 +144,7 @@ class StartHypotheses:
         missed = np.zeros((len(members), members[0].refs.size))
         for h, m in enumerate(members):
             for v, ref in enumerate(m.refs):
-                a = associate_nearest(frame, m.poses[v], CONSENSUS_COS)[int(ref)]
+                a = associate_nearest(frame, m.poses[v], CONSENSUS_COS, observer=int(ref))
                 missed[h, v] = valid[int(ref)].sum() - (a >= 0).sum()
         if self._missed.shape != missed.shape:
             self._missed = np.zeros_like(missed)

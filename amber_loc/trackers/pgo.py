@@ -220,31 +220,33 @@ class PGOOptions(Checked):
 
 
 def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
-                      cos_threshold: float) -> np.ndarray:
+                      cos_threshold: float, observer: int | None = None) -> np.ndarray:
     """(N, K) robot index per detection from predicted bearings of ``poses`` (N, 4) (any common
-    frame): mutual best cosine above the threshold, else -1 (unmatched); -2 padding."""
+    frame): mutual best cosine above the threshold, else -1 (unmatched); -2 padding. With
+    ``observer``, only that robot's detections, (K,) (the same row, computed alone)."""
     b = frame.bearings
     n, k = b.valid.shape
-    out = np.where(b.valid, -1, -2)
-    if k == 0 or not b.valid.any():
-        return out
-    d = poses[None, :, :3] - poses[:, None, :3]  # (obs, tgt, 3)
-    c, s = np.cos(poses[:, 3])[:, None], np.sin(poses[:, 3])[:, None]
+    rows = np.arange(n) if observer is None else np.array([observer])
+    valid = b.valid[rows]
+    out = np.where(valid, -1, -2)
+    if k == 0 or not valid.any():
+        return out if observer is None else out[0]
+    d = poses[None, :, :3] - poses[rows, None, :3]  # (obs, tgt, 3)
+    c, s = np.cos(poses[rows, 3])[:, None], np.sin(poses[rows, 3])[:, None]
     body = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]],
                     -1)
     unit = body / np.maximum(np.linalg.norm(body, axis=-1, keepdims=True), 1e-9)
-    cos = np.einsum("okc,otc->okt", b.vectors, unit)  # (obs, det, tgt)
-    cos[:, :, np.arange(n)] = np.where(np.eye(n, dtype=bool)[:, None, :], -2.0,
-                                       cos[:, :, np.arange(n)])
-    cos = np.where(b.valid[..., None], cos, -2.0)
+    cos = np.einsum("okc,otc->okt", b.vectors[rows], unit)  # (obs, det, tgt)
+    cos[np.arange(rows.size), :, rows] = -2.0  # no robot detects itself
+    cos = np.where(valid[..., None], cos, -2.0)
     best_t = cos.argmax(2)
     best_d = cos.argmax(1)  # (obs, tgt)
-    obs, det = np.nonzero(b.valid)
+    obs, det = np.nonzero(valid)
     tgt = best_t[obs, det]
     mutual = best_d[obs, tgt] == det
     ok = mutual & (cos[obs, det, tgt] >= cos_threshold)
     out[obs[ok], det[ok]] = tgt[ok]
-    return out
+    return out if observer is None else out[0]
 
 
 CONSENSUS_COS = 0.99
