@@ -21,6 +21,41 @@ def _write_json(obj: dict, path: str | None) -> None:
     print(write_json(obj, path))
 
 
+def _settings(env: dict[str, Any], items: list[str]) -> dict[str, Any]:
+    """``--set`` items -> TrainConfig overrides; ``env.a.b=v`` sets one key inside the
+    config's ``env`` mapping (the rest of it kept), other keys replace a field."""
+    import copy
+
+    from .evaluate import _key_values
+    out: dict[str, Any] = {}
+    merged = copy.deepcopy(env)
+    for key, value in _key_values(items, "train --set (KEY=VALUE, e.g. learning_rate=1e-5 "
+                                         "or env.task.collision_penalty=0.05)").items():
+        value = _number(value)
+        if not key.startswith("env."):
+            out[key] = value
+            continue
+        *parents, leaf = key.split(".")[1:]
+        node = merged
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"train --set {key}: env.{part} is not a mapping")
+        node[leaf] = value
+        out["env"] = merged
+    return out
+
+
+def _number(value: Any) -> Any:
+    """YAML reads ``1e-5`` as a string (1.1 wants ``1.0e-5``): such strings as floats."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .config import load_train_config
     from .train import train
@@ -32,6 +67,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.save is not None:
         overrides["save_path"] = args.save
     cfg = load_train_config(args.config, **overrides)
+    if args.set:
+        cfg = load_train_config(args.config, **overrides, **_settings(cfg.env, args.set))
     res = train(cfg, verbose=0 if args.quiet else 1)
     last = res.curve[-1] if res.curve else {}
     print(f"saved {res.path} after {res.wall_s:.1f} s; last rollout: "
@@ -67,6 +104,9 @@ def add_agent_commands(sub: Any, bench_sub: Any) -> None:
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--timesteps", type=int, default=None, help="override total_timesteps")
     t.add_argument("--save", default=None, help="override save_path")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, repeatable (learning_rate=1e-5, "
+                        "env.task.collision_penalty=0.05 sets one key inside env)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser("evaluate", help="task success per tracker with 95%% CIs (JSON out)")

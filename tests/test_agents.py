@@ -318,3 +318,19 @@ def test_behaviour_cloning_fits_the_scripted_controller(tmp_path):
     assert error() < 0.3 * before, (before, error())
     res = train(cfg, verbose=0)  # through train(): the sidecar records it
     assert json.loads(res.path.with_suffix(".json").read_text())["bc"]["samples"] == 240
+
+
+def test_cli_train_set_overrides_fields_and_one_env_key(tmp_path):
+    """``amber train --set``: a field replaced, one key set inside ``env`` with the rest of the
+    config's env kept (its sidecar records the config the run used); bad items raise."""
+    save = tmp_path / "set.zip"
+    assert cli_main(["train", "--config", "tiny", "--timesteps", "128", "--save", str(save),
+                     "--quiet", "--set", "learning_rate=1e-5",
+                     "--set", "env.task.collision_penalty=0.05"]) == 0
+    cfg = json.loads(save.with_suffix(".json").read_text())["config"]
+    assert cfg["learning_rate"] == 1e-5
+    assert cfg["env"] == {"max_steps": 40, "world": {"random_obstacles": 0},
+                          "task": {"collision_penalty": 0.05}}
+    assert cli_main(["train", "--config", "tiny", "--set", "bogus=1"]) == 2
+    assert cli_main(["train", "--config", "tiny", "--set", "no-equals-sign"]) == 2
+    assert cli_main(["train", "--config", "tiny", "--set", "env.max_steps.x=1"]) == 2
