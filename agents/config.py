@@ -39,6 +39,9 @@ class TrainConfig(Checked):
     (:class:`~agents.callbacks.ValidationCallback`). ``bc_episodes`` > 0 first clones the
     scripted controller into the policy (that many episodes per robot count, ``bc_epochs``
     passes at ``bc_learning_rate``; :mod:`agents.bc`), after ``init_policy`` if one is set.
+    ``guide_epochs`` > 0 keeps the scripted controller as a teacher during PPO: after every
+    update, that many passes of the same fit on the rollout's own observations, Adam at
+    ``guide_learning_rate`` (:class:`~agents.bc.GuideCallback`).
     """
 
     name: str = "run"
@@ -78,6 +81,8 @@ class TrainConfig(Checked):
     bc_episodes: int = num(0, 0, integer=True)
     bc_epochs: int = num(30, 1, integer=True)
     bc_learning_rate: float = num(1e-3, 0.0, lo_open=True, finite=True)
+    guide_epochs: int = num(0, 0, integer=True)
+    guide_learning_rate: float = num(1e-4, 0.0, lo_open=True, finite=True)
 
     def _check(self) -> None:
         try:

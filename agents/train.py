@@ -10,7 +10,8 @@ final model is saved atomically to ``save_path`` (default ``<out_dir>/<name>/fin
 ``save_path`` is the run's best by validation (the sidecar lists every validation) and the
 last one is saved beside it as ``<stem>_last.zip``; :class:`TrainResult` ``model`` is the last.
 With ``bc_episodes`` the policy first clones the scripted controller (:mod:`agents.bc`; the
-sidecar's ``bc`` entry has its samples and per-epoch loss).
+sidecar's ``bc`` entry has its samples and per-epoch loss); with ``guide_epochs`` it stays the
+teacher during PPO (:class:`~agents.bc.GuideCallback`; the sidecar's ``guide_loss``).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from amber_env import swarm_v0
 from amber_env.atomic import atomic_write_text
 from amber_loc.wrappers import LocalizationWrapper
 
-from .bc import clone
+from .bc import GuideCallback, clone
 from .callbacks import (
     CriticWarmupCallback,
     CurriculumCallback,
@@ -129,6 +130,10 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
                                     cfg.curriculum_window, verbose=verbose)
     warmup = CriticWarmupCallback(cfg.critic_warmup, verbose=verbose)
     callbacks: list[Any] = [warmup, curriculum, progress]
+    guide = (GuideCallback(cfg.guide_epochs, cfg.guide_learning_rate, cfg.seed)
+             if cfg.guide_epochs else None)
+    if guide is not None:
+        callbacks.append(guide)
     path = Path(cfg.save_path or run_dir / "final.zip").with_suffix(".zip")
     validation = _validation(cfg, path, curriculum, verbose)
     if validation is not None:
@@ -142,6 +147,8 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
                             "stages": curriculum.history}
     if bc is not None:
         meta["bc"] = bc
+    if guide is not None:
+        meta["guide_loss"] = guide.history
     if validation is None or validation.best is None:  # (never validated: the last one)
         atomic_save(model, path)
     if validation is not None:

@@ -13,7 +13,10 @@ finished slots get ``terminal_observation``, ``episode`` (``r``: the robot's ret
 length) and ``is_success`` infos (SB3 logs ``rollout/success_rate`` from them).
 
 Seeding: :meth:`seed` (called by ``PPO(seed=...)``) fixes the seed of the next :meth:`reset`;
-copy ``c`` is reset with ``seed + c`` and later episodes follow each env's own generator.
+copy ``c`` is reset with ``seed + c`` and later episodes follow each env's own generator. The
+fresh copies of a curriculum stage (:meth:`set_robots`) are reset with
+``seed + STAGE_SEED_STRIDE * robots + c`` (without this they drew OS entropy and every
+curriculum run after its first stage change was unrepeatable).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from amber_env.tasks.base import EXTRA, ODOM, OWN, TARGET
 __all__ = ["SwarmVecEnv", "pad_observations", "BASE_DIM", "obs_dim"]
 
 BASE_DIM = OWN + ODOM + TARGET + EXTRA
+STAGE_SEED_STRIDE = 1_000_000  # a stage's seeds, disjoint from evaluation's and cloning's
 
 
 def obs_dim(k: int, cov: bool) -> int:
@@ -68,6 +72,7 @@ class SwarmVecEnv(VecEnv):
         super().__init__(slots, space, probe.action_space(a0))
         self._probe = probe
         self._base_seed: int | None = None
+        self._root_seed: int | None = None
         self.obs_len = obs_dim(k_max, cov)
         act_shape: tuple[int, ...] = tuple(probe.action_space(a0).shape)
         self._actions = np.zeros((slots, *act_shape), np.float32)
@@ -90,10 +95,12 @@ class SwarmVecEnv(VecEnv):
         self._returns = np.zeros(self.num_envs)
         self._lengths = np.zeros(copies, int)
         self._obs = np.zeros((self.num_envs, self.obs_len), np.float32)
+        if self._root_seed is not None:
+            self._base_seed = self._root_seed + STAGE_SEED_STRIDE * robots
 
     # ---- VecEnv API -----------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        self._base_seed = seed
+        self._base_seed = self._root_seed = seed
         return [None if seed is None else seed + c for c in range(len(self.envs))]
 
     def reset(self) -> np.ndarray:

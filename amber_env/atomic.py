@@ -15,7 +15,9 @@ __all__ = ["atomic_write", "atomic_write_text", "write_json"]
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp)`` on a temporary file next to ``path`` (parents created), then
-    ``os.replace`` it onto ``path``; on any failure the temporary file is removed."""
+    ``os.replace`` it onto ``path``; on any failure the temporary file is removed. The file
+    gets the permissions ``open()`` would give it (``0o666`` less the umask), not
+    ``mkstemp``'s owner-only ``0o600``."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp",
@@ -24,11 +26,19 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     tmp = Path(tmp_name)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, target)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return target
+
+
+def _umask() -> int:
+    """The process umask (read by setting and restoring it: ``os`` has no getter)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:

@@ -14,7 +14,7 @@ from .belief import NEIGHBOUR_FEATURES
 from .config import EnvConfig
 from .tasks.base import EXTRA, ODOM, OWN, TARGET
 
-__all__ = ["scripted_actions"]
+__all__ = ["scripted_actions", "scripted_action_array"]
 
 _T0 = OWN + ODOM
 _E0 = _T0 + TARGET
@@ -34,11 +34,20 @@ def scripted_actions(cfg: EnvConfig, obs: dict[str, np.ndarray], gain: float = 1
     if not obs:
         return {}
     agents = list(obs)
-    x = np.stack([obs[a] for a in agents]).astype(float)
+    acts = scripted_action_array(cfg, np.stack([obs[a] for a in agents]), gain)
+    return {a: acts[i] for i, a in enumerate(agents)}
+
+
+def scripted_action_array(cfg: EnvConfig, obs: np.ndarray, gain: float = 1.0) -> np.ndarray:
+    """(N, obs_dim) observations -> (N, action_dim) float32 actions (:func:`scripted_actions`
+    on stacked rows; extra empty neighbour slots, mask 0, change nothing)."""
+    x = np.asarray(obs, float)
+    if x.ndim != 2:
+        raise ValueError(f"scripted_action_array: obs shape {x.shape}; expected (N, obs_dim)")
     r = cfg.robot
     goal = x[:, _T0:_T0 + 2] * gain + 2.0 * _repulsion(x, 4.0 * r.radius)
     leader = x[:, _E0] > 0.5
-    acts = np.zeros((len(agents), 2 if r.drive == "unicycle" else 3))
+    acts = np.zeros((len(x), 2 if r.drive == "unicycle" else 3))
     vel = 2.5 * goal
     ff = ~leader & np.any(x[:, _E0 + 1:_E0 + 3] != 0.0, 1)  # formation slot_velocity
     vel[ff] += x[ff, _E0 + 1:_E0 + 3]
@@ -61,4 +70,4 @@ def scripted_actions(cfg: EnvConfig, obs: dict[str, np.ndarray], gain: float = 1
     if r.kind == "aerial":
         acts = np.concatenate([acts, np.clip(x[:, _T0 + 2:_T0 + 3] / max(r.max_vz, 1e-6),
                                              -1, 1)], 1)
-    return {a: acts[i].astype(np.float32) for i, a in enumerate(agents)}
+    return acts.astype(np.float32)

@@ -145,6 +145,22 @@ def test_curriculum_stage_change_keeps_the_policy(tmp_path):
     assert [h["robots"] for h in cb2.history] == [2.0, 4.0]
 
 
+def test_a_curriculum_run_repeats_across_its_stage_change(tmp_path):
+    """Multi-update determinism through a curriculum switch: the new stage's env copies are
+    seeded from the run's seed (they drew OS entropy before), so two runs of one seed agree
+    on every weight after updates at the second stage, and another seed does not."""
+    def run(seed):
+        cfg = _tiny(tmp_path, seed=seed, robots=[2, 4], slots=8, total_timesteps=8 * 64 * 4,
+                    curriculum_threshold=0.0, curriculum_window=1)
+        res = train(cfg, verbose=0)
+        assert [s["robots"] for s in res.stages] == [2.0, 4.0]
+        assert res.stages[1]["timesteps"] <= 8 * 64 * 2  # >= 2 updates at 4 robots
+        return _params(res.model), [r["ep_return"] for r in res.curve]
+    (a, ca), (b, cb), (c, _) = run(3), run(3), run(4)
+    assert all(torch.equal(a[k], b[k]) for k in a) and ca == cb
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
 def test_critic_warmup_trains_only_the_value_function_then_everything(tmp_path):
     cfg = _tiny(tmp_path, total_timesteps=512, learning_rate=1e-3)
     model = make_model(cfg, make_vec_env(cfg))
@@ -318,6 +334,43 @@ def test_behaviour_cloning_fits_the_scripted_controller(tmp_path):
     assert error() < 0.3 * before, (before, error())
     res = train(cfg, verbose=0)  # through train(): the sidecar records it
     assert json.loads(res.path.with_suffix(".json").read_text())["bc"]["samples"] == 240
+
+
+def test_guide_keeps_ppo_near_the_scripted_controller(tmp_path):
+    """``guide_epochs``: the same PPO run with the scripted teacher ends with deterministic
+    actions much closer to the scripted controller's on held-out episodes than without it;
+    one guide step per PPO update, its loss falling, recorded in the sidecar."""
+    from agents.bc import scripted_dataset
+    held_out = _tiny(tmp_path, seed=9)
+    x, y = map(torch.from_numpy, scripted_dataset(held_out, make_env_fn(held_out), 2))
+    errors = {}
+    for epochs in (0, 20):
+        cfg = load_train_config("tiny", out_dir=str(tmp_path), total_timesteps=2048,
+                                guide_epochs=epochs, guide_learning_rate=3e-3,
+                                save_path=str(tmp_path / f"g{epochs}.zip"))
+        res = train(cfg, verbose=0)
+        with torch.no_grad():
+            act = res.model.policy.get_distribution(x).distribution.mean
+        errors[epochs] = float(torch.mean((act - y) ** 2))
+    assert errors[20] < 0.3 * errors[0], errors
+    loss = json.loads((tmp_path / "g20.json").read_text())["guide_loss"]
+    updates = 2048 // (cfg.n_steps * cfg.slots)
+    assert len(loss) == updates and loss[-1] < 0.5 * loss[0], loss
+
+
+def test_scripted_action_array_matches_the_dict_form_and_ignores_padding():
+    from agents.vec_env import pad_observations
+    from amber_env.scripted import scripted_action_array, scripted_actions
+    env = swarm_v0.parallel_env("cluttered_lab", num_robots=4)
+    obs, _ = env.reset(seed=3)
+    d = scripted_actions(env.unwrapped.cfg, obs)
+    x = np.stack(list(obs.values()))
+    padded = pad_observations(x, env.unwrapped.k, env.unwrapped.k + 3, False)
+    for arr in (scripted_action_array(env.unwrapped.cfg, x),
+                scripted_action_array(env.unwrapped.cfg, padded)):
+        np.testing.assert_array_equal(arr, np.stack(list(d.values())))
+    with pytest.raises(ValueError, match="obs shape"):
+        scripted_action_array(env.unwrapped.cfg, x[0])
 
 
 def test_cli_train_set_overrides_fields_and_one_env_key(tmp_path):

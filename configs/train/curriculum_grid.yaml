@@ -3,8 +3,11 @@
 # where the wedge's 6.4 m half-width does not), the leader's turns bounded by the farthest
 # slot's speed (feasible_turns) and each follower told its slot's velocity (slot_velocity, the
 # leader's broadcast command). The policy starts as a behaviour clone of the scripted
-# controller (bc_episodes per robot count, agents/bc.py), then PPO runs the curriculum; the
-# best of the held-out validations at 16 robots is kept. Ground truth in the loop.
+# controller (bc_episodes per robot count, agents/bc.py), then PPO runs the curriculum with the
+# scripted controller kept as a teacher (guide_epochs: after every PPO update, that many passes
+# fitting the policy's mean action to the scripted actions on the rollout's own observations,
+# agents.bc.GuideCallback); the best of the held-out validations at 16 robots is kept. Ground
+# truth in the loop. `--set guide_epochs=0` gives session 17's unguided run.
 name: curriculum_grid
 scenario: cluttered_lab
 env: {max_steps: 200, task: {shape: grid, feasible_turns: true, slot_velocity: true}}
@@ -14,6 +17,8 @@ tracker: oracle
 seed: 0
 bc_episodes: 5
 bc_epochs: 30
+guide_epochs: 10
+guide_learning_rate: 0.0003
 log_std_init: -1.5
 total_timesteps: 524288
 n_steps: 128
@@ -27,4 +32,4 @@ checkpoint_every: 131072
 validate_every: 65536     # 20 held-out 400-step episodes at 16 robots (seeds 5000..)
 validate_episodes: 20
 out_dir: out/train
-save_path: out/train/curriculum_grid.zip   # not shipped: below the 0.7 target (README)
+save_path: agents/checkpoints/curriculum_grid.zip   # shipped (README: 16 robots on the grid)
