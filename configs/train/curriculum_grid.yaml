@@ -7,7 +7,8 @@
 # scripted controller kept as a teacher (guide_epochs: after every PPO update, that many passes
 # fitting the policy's mean action to the scripted actions on the rollout's own observations,
 # agents.bc.GuideCallback); the best of the held-out validations at 16 robots is kept. Ground
-# truth in the loop. `--set guide_epochs=0` gives session 17's unguided run.
+# truth in the loop. `--set guide_epochs=0` gives session 17's unguided run (pass `--save` to keep
+# the shipped file: save_path below is the package's checkpoint).
 name: curriculum_grid
 scenario: cluttered_lab
 env: {max_steps: 200, task: {shape: grid, feasible_turns: true, slot_velocity: true}}
