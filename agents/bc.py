@@ -1,7 +1,7 @@
 """Behaviour cloning of the scripted controller: a warm start for PPO (``TrainConfig.bc_episodes``).
 
 1. :func:`scripted_dataset` runs the observation-driven scripted controller
-   (:func:`amber_env.scripted.scripted_actions`) for ``bc_episodes`` episodes at every robot
+   (:func:`amber_env.scripted.scripted_action_array`) for ``bc_episodes`` episodes at every robot
    count of a config, in the config's own training envs (scenario, env overrides, tracker in the
    loop: it acts on the same observations the policy will), and records each agent's
    observation, padded to the policy's neighbour slots, with the scripted action.
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from amber_env.scripted import scripted_action_array, scripted_actions
+from amber_env.scripted import scripted_action_array
 
 from .config import TrainConfig
 from .vec_env import pad_observations
@@ -49,12 +49,12 @@ def scripted_dataset(cfg: TrainConfig, make: Callable[[int], Any],
             obs, _ = env.reset(seed=100_000 + 1000 * cfg.seed + 100 * n + e)
             swarm = env.unwrapped
             while env.agents:
-                act = scripted_actions(swarm.cfg, obs)
                 agents = list(obs)
-                xs.append(pad_observations(np.stack([obs[a] for a in agents]), swarm.k,
-                                           cfg.neighbours, cfg.covariance_features))
-                ys.append(np.stack([act[a] for a in agents]))
-                obs, *_ = env.step(act)
+                x = np.stack([obs[a] for a in agents])
+                y = scripted_action_array(swarm.cfg, x)
+                xs.append(pad_observations(x, swarm.k, cfg.neighbours, cfg.covariance_features))
+                ys.append(y)
+                obs, *_ = env.step(dict(zip(agents, y)))
         env.close()
     return (np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32))
 

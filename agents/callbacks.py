@@ -13,7 +13,6 @@ trains only the value function for the first timesteps of a run started from a s
 from __future__ import annotations
 
 import csv
-import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -34,11 +33,7 @@ def atomic_save(model: Any, path: str | Path) -> Path:
     path = Path(path)
     if path.suffix != ".zip":
         path = path.with_suffix(".zip")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.zip")
-    model.save(tmp)
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, model.save)
 
 
 def _robots(env: Any) -> int:
