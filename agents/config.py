@@ -41,7 +41,14 @@ class TrainConfig(Checked):
     passes at ``bc_learning_rate``; :mod:`agents.bc`), after ``init_policy`` if one is set.
     ``guide_epochs`` > 0 keeps the scripted controller as a teacher during PPO: after every
     update, that many passes of the same fit on the rollout's own observations, Adam at
-    ``guide_learning_rate`` (:class:`~agents.bc.GuideCallback`).
+    ``guide_learning_rate`` (:class:`~agents.bc.GuideCallback`). ``dagger_rounds`` > 0
+    trains the policy by privileged imitation with the tracker in the loop before PPO: the
+    policy acts on its estimates and ``dagger_teacher`` (an SB3 zip or ``"scripted"``),
+    acting on the simulator's truth (``dagger_teacher_view: truth``) or on the same
+    estimates (``estimate``), labels its states; ``dagger_episodes`` episodes per round
+    and robot count, teacher-driven steps with probability ``dagger_beta ** round``,
+    ``dagger_epochs`` passes over the aggregated data at ``dagger_learning_rate``
+    (:mod:`agents.dagger`).
     """
 
     name: str = "run"
@@ -83,6 +90,13 @@ class TrainConfig(Checked):
     bc_learning_rate: float = num(1e-3, 0.0, lo_open=True, finite=True)
     guide_epochs: int = num(0, 0, integer=True)
     guide_learning_rate: float = num(1e-4, 0.0, lo_open=True, finite=True)
+    dagger_teacher: str | None = None
+    dagger_teacher_view: str = choice("truth", "truth", "estimate")
+    dagger_rounds: int = num(0, 0, integer=True)
+    dagger_episodes: int = num(10, 1, 100, integer=True)
+    dagger_beta: float = num(0.5, 0.0, 1.0)
+    dagger_epochs: int = num(10, 1, integer=True)
+    dagger_learning_rate: float = num(3e-4, 0.0, lo_open=True, finite=True)
 
     def _check(self) -> None:
         try:
@@ -97,6 +111,13 @@ class TrainConfig(Checked):
         if self.critic_warmup and not self.init_policy:
             raise ValueError(f"TrainConfig.critic_warmup={self.critic_warmup!r} needs "
                              "init_policy: it protects a loaded policy (0 without one)")
+        if self.dagger_rounds and not self.dagger_teacher:
+            raise ValueError(f"TrainConfig.dagger_rounds={self.dagger_rounds!r} needs "
+                             "dagger_teacher: an SB3 zip or 'scripted'")
+        if self.dagger_teacher not in (None, "scripted") \
+                and not str(self.dagger_teacher).endswith(".zip"):
+            raise ValueError(f"TrainConfig.dagger_teacher={self.dagger_teacher!r}; allowed "
+                             "None, 'scripted' or a path to an SB3 .zip")
 
     def env_kwargs(self, robots: int) -> dict[str, Any]:
         """Keyword arguments of ``swarm_v0.parallel_env`` for one stage."""

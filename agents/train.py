@@ -11,7 +11,10 @@ final model is saved atomically to ``save_path`` (default ``<out_dir>/<name>/fin
 last one is saved beside it as ``<stem>_last.zip``; :class:`TrainResult` ``model`` is the last.
 With ``bc_episodes`` the policy first clones the scripted controller (:mod:`agents.bc`; the
 sidecar's ``bc`` entry has its samples and per-epoch loss); with ``guide_epochs`` it stays the
-teacher during PPO (:class:`~agents.bc.GuideCallback`; the sidecar's ``guide_loss``).
+teacher during PPO (:class:`~agents.bc.GuideCallback`; the sidecar's ``guide_loss``). With
+``dagger_rounds`` the policy is then trained by privileged imitation in the loop
+(:mod:`agents.dagger`; the sidecar's ``dagger`` entry has every round's samples, loss and
+success) before PPO's ``total_timesteps`` (0: imitation alone).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from .callbacks import (
     atomic_save,
 )
 from .config import TrainConfig
+from .dagger import dagger
 from .evaluate import PolicyRunner, validate
 from .policy import NeighbourSetExtractor
 from .vec_env import SwarmVecEnv
@@ -124,6 +128,7 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
             raise ValueError(f"TrainConfig.init_policy={cfg.init_policy!r} does not exist")
         model.set_parameters(cfg.init_policy, exact_match=True, device="cpu")
     bc = clone(model, cfg, make_env_fn(cfg)) if cfg.bc_episodes else None
+    dag = dagger(model, cfg, make_env_fn(cfg), verbose) if cfg.dagger_rounds else None
     model.set_logger(_logger(run_dir))
     progress = ProgressCallback(run_dir, cfg.checkpoint_every, verbose=verbose)
     curriculum = CurriculumCallback(cfg.robots, cfg.curriculum_threshold,
@@ -147,6 +152,8 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
                             "stages": curriculum.history}
     if bc is not None:
         meta["bc"] = bc
+    if dag is not None:
+        meta["dagger"] = dag
     if guide is not None:
         meta["guide_loss"] = guide.history
     if validation is None or validation.best is None:  # (never validated: the last one)

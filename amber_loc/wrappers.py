@@ -13,6 +13,10 @@ of ``sigma_m`` / ``sigma_yaw`` per view, per robot, per step; seeded from the en
 checkpoint ``path`` (default: shipped); options ``seed`` and any field of ``AnyAmberOptions`` or
 ``PGOOptions``; resolved lazily; a clear error when that module is not installed).
 
+``truth_observations``: the wrapped env's own observations (from ground truth) of the last
+``reset`` / ``step``, for privileged teachers (``agents.dagger``'s labels); the agents never
+see them unless the tracker is the oracle.
+
 ``infos[agent]["loc_error_m"]``: RMS position error (m, x-y-z) of the agent's view over the
 robots it estimates (its own entry excluded in robot-frame views), ``nan`` when it estimates none.
 
@@ -281,6 +285,7 @@ class LocalizationWrapper(BaseParallelWrapper):
         self._steps = 0
         self._seed_rng = np.random.default_rng(seed)
         self.estimate: Estimate | None = None
+        self.truth_observations: dict[str, np.ndarray] = {}
         self._spaces = self._build_spaces()
 
     # ---- spaces ---------------------------------------------------------------------------
@@ -306,6 +311,7 @@ class LocalizationWrapper(BaseParallelWrapper):
     # ---- API ------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
+        self.truth_observations = dict(obs)
         tseed = int(seed) if seed is not None else int(self._seed_rng.integers(2**31))
         _reseed(self.tracker, tseed)
         self.tracker.reset()
@@ -317,6 +323,7 @@ class LocalizationWrapper(BaseParallelWrapper):
 
     def step(self, actions: dict[str, Any]):
         obs, rew, term, trunc, infos = self.env.step(actions)
+        self.truth_observations = dict(obs)
         obs, err = self._localize(list(obs))
         for a in infos:
             infos[a] = {**infos[a], "loc_error_m": err[a]}
