@@ -68,6 +68,18 @@ def _episode(student: PolicyRunner, teacher: PolicyRunner | ScriptedRunner, env:
                     "success": float(bool(info.get("success", False)))}
 
 
+def _check_teacher(teacher: PolicyRunner | ScriptedRunner, cfg: TrainConfig) -> None:
+    """A teacher policy must read the observations it is given: truth observations carry no
+    covariance features, estimate observations carry the config's."""
+    wants = cfg.covariance_features and cfg.dagger_teacher_view == "estimate"
+    if teacher.cov != wants:
+        raise ValueError(f"dagger_teacher={cfg.dagger_teacher!r} reads covariance features "
+                         f"({teacher.cov}) but its {cfg.dagger_teacher_view} observations "
+                         f"{'carry' if wants else 'carry no'} covariance features "
+                         f"(covariance_features={cfg.covariance_features}); use a teacher "
+                         "trained with the same observation layout")
+
+
 def collect_round(student: PolicyRunner, teacher: PolicyRunner | ScriptedRunner,
                   cfg: TrainConfig, make: Callable[[int], Any], rnd: int
                   ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
@@ -98,7 +110,7 @@ def collect_round(student: PolicyRunner, teacher: PolicyRunner | ScriptedRunner,
 
 def dagger(model: Any, cfg: TrainConfig, make: Callable[[int], Any],
            verbose: int = 0) -> dict[str, Any]:
-    """Train ``model.policy`` by privileged DAgger (module doc); returns ``{"teacher",
+    """Train ``model.policy`` by DAgger (module doc); returns ``{"teacher",
     "rounds": [per-round stats with "samples" and "loss"], "wall_s"}``; ``verbose`` prints
     a line per round."""
     if not cfg.dagger_teacher:
@@ -106,6 +118,7 @@ def dagger(model: Any, cfg: TrainConfig, make: Callable[[int], Any],
                          "'scripted')")
     t0 = time.perf_counter()
     teacher = load_policy(cfg.dagger_teacher)
+    _check_teacher(teacher, cfg)
     student = PolicyRunner.from_model(model, {"config": cfg.to_dict()}, name="student")
     opt = torch.optim.Adam(model.policy.parameters(), lr=cfg.dagger_learning_rate)
     gen = torch.Generator().manual_seed(cfg.seed)

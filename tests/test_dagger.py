@@ -109,3 +109,13 @@ def test_estimate_view_labels_are_the_teachers_answer_to_the_same_estimates(tmp_
         x, y, _ = collect_round(runner, load_policy("scripted"), cfg, make, 0)
         labels[view] = np.abs(y - scripted_action_array(make(2).unwrapped.cfg, x)).max()
     assert labels["estimate"] < 1e-6 < 0.05 < labels["truth"], labels
+
+
+def test_a_teacher_with_another_observation_layout_is_refused(tmp_path):
+    """A teacher trained with covariance features cannot read truth observations."""
+    teacher = tmp_path / "cov.zip"
+    train(_cfg(tmp_path, save_path=str(teacher), tracker="oracle", tracker_kwargs={},
+               dagger_teacher=None, covariance_features=True, total_timesteps=64), verbose=0)
+    cfg = _cfg(tmp_path, dagger_rounds=1, dagger_teacher=str(teacher))
+    with pytest.raises(ValueError, match="covariance features"):
+        dagger(make_model(cfg, make_vec_env(cfg)), cfg, make_env_fn(cfg))
