@@ -132,8 +132,8 @@ class GuideCallback(BaseCallback):
         x = obs.reshape(-1, obs.shape[-1])
         x = x[np.any(x != 0.0, 1)]
         venv: Any = self.training_env.unwrapped  # a SwarmVecEnv
-        swarm_cfg = venv.envs[0].unwrapped.cfg
-        self._batch = (torch.from_numpy(x), torch.from_numpy(scripted_action_array(swarm_cfg, x)))
+        labels = scripted_action_array(venv.swarm_cfg, x)
+        self._batch = (torch.from_numpy(x), torch.from_numpy(labels))
 
     def _on_rollout_start(self) -> None:
         self._guide()

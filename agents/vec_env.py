@@ -98,6 +98,11 @@ class SwarmVecEnv(VecEnv):
         if self._root_seed is not None:
             self._base_seed = self._root_seed + STAGE_SEED_STRIDE * robots
 
+    @property
+    def swarm_cfg(self) -> Any:
+        """The current stage's ``SwarmConfig`` (every copy shares it)."""
+        return self.envs[0].unwrapped.cfg
+
     # ---- VecEnv API -----------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
         self._base_seed = self._root_seed = seed
