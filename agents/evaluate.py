@@ -6,7 +6,9 @@ the same for every tracker) run the policy deterministically on
 success flag at the last step), return (mean over robots of the summed rewards), collisions
 (robot-contact steps summed over robots) and localization RMSE (m, over steps and agents of
 ``infos[agent]["loc_error_m"]``). Reported: the success rate with a Wilson 95 % interval, and the
-means of the others with normal 95 % intervals (``mean +- 1.96 s / sqrt(n)``).
+means of the others with normal 95 % intervals (``mean +- 1.96 s / sqrt(n)``), and each
+episode's success in seed order (``episode_success``: the same seeds for every tracker and
+policy, so two runs compare episode by episode).
 
 Episodes run in the scenario's own length (``max_steps`` of the scenario file, 400 steps for
 ``cluttered_lab``) unless ``max_steps`` is given, with the training config's other env overrides
@@ -208,7 +210,8 @@ def _summarize(runner: PolicyRunner | ScriptedRunner, spec: str, robots: int,
     s = np.array([r["success"] for r in rows])
     out: dict[str, Any] = {"policy": runner.path.stem, "tracker": spec, "robots": robots,
                            "episodes": len(rows), "success_rate": float(s.mean()),
-                           "success_ci95": list(wilson_interval(int(s.sum()), len(rows)))}
+                           "success_ci95": list(wilson_interval(int(s.sum()), len(rows))),
+                           "episode_success": [int(x) for x in s]}
     for key in ("return", "collisions", "rmse_m"):
         m, lo, hi = mean_interval(np.array([r[key] for r in rows]))
         out[key], out[f"{key}_ci95"] = m, [lo, hi]

@@ -74,9 +74,13 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
 
 def _finetune_sequences(args: argparse.Namespace):
-    """(fine-tuning sequence, name) of ``--scene`` or ``--real``."""
-    if bool(args.scene) == bool(args.real):
-        raise ValueError("give exactly one of --scene NAME or --real SPEC")
+    """(fine-tuning sequence, name) of ``--scene``, ``--real`` or ``--env``."""
+    if sum(map(bool, (args.scene, args.real, args.env))) != 1:
+        raise ValueError("give exactly one of --scene NAME, --real SPEC or --env SCENARIO")
+    if args.env:
+        from amber_loc.data.env_episode import env_episode
+        seq = env_episode(args.env, args.robots, args.env_seed, args.frames)
+        return seq, seq.name
     if args.scene:
         from amber_loc.data.scenes import simulate
         return simulate(args.scene, "finetune"), args.scene
@@ -201,6 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
     ft = sub.add_parser("finetune", help="fine-tune AnyAmber on ONE trajectory")
     ft.add_argument("--scene", default=None, help="a scene of configs/scenes (its finetune split)")
     ft.add_argument("--real", default=None, help="KIND=DIR, DIR or KIND: its first part")
+    ft.add_argument("--env", default=None,
+                    help="an amber_env scenario: one scripted episode of it (in-loop deployment)")
+    ft.add_argument("--robots", type=int, default=4, help="with --env: robot count")
+    ft.add_argument("--env-seed", type=int, default=7001,
+                    help="with --env: the episode's seed (keep it off the evaluation's seeds)")
+    ft.add_argument("--frames", type=int, default=None,
+                    help="with --env: steps (default: the scenario's max_steps)")
     ft.add_argument("--checkpoint", default=None, help="start from (default: shipped pretrained)")
     ft.add_argument("--scratch", action="store_true", help="start from random weights")
     ft.add_argument("--out", required=True)

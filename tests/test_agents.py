@@ -198,6 +198,8 @@ def test_save_load_round_trip_and_evaluate(tmp_path):
     keys = {"policy", "tracker", "robots", "episodes", "success_rate", "success_ci95",
             "return", "collisions", "rmse_m"}
     assert all(keys <= set(r) for r in rows)
+    assert all(len(r["episode_success"]) == 2 and set(r["episode_success"]) <= {0, 1}
+               and np.mean(r["episode_success"]) == r["success_rate"] for r in rows)
     assert rows[0]["rmse_m"] == pytest.approx(0.0, abs=1e-9)
     assert rows[1]["rmse_m"] > 0.3
 
