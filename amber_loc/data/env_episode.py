@@ -30,12 +30,12 @@ def env_episode(scenario: str, robots: int, seed: int, frames: int | None = None
     """``frames`` steps (default: the scenario's ``max_steps``) of ``scenario`` with ``robots``
     robots driven by the scripted controller on ground truth, seeded by ``seed``; extra
     keyword arguments go to ``swarm_v0.parallel_env``."""
-    for field, value, lo in (("robots", robots, 1), ("seed", seed, 0)):
+    for field, value, lo in (("robots", robots, 1), ("seed", seed, 0), ("frames", frames, 2)):
+        if value is None and field == "frames":
+            continue
         if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-            raise ValueError(f"env_episode: {field}={value!r}; expected an integer >= {lo}")
-    if frames is not None and (isinstance(frames, bool) or not isinstance(frames, int)
-                               or frames < 2):
-        raise ValueError(f"env_episode: frames={frames!r}; expected an integer >= 2 or None")
+            raise ValueError(f"env_episode: {field}={value!r}; expected an integer >= {lo}"
+                             + (" or None" if field == "frames" else ""))
     env = swarm_v0.parallel_env(scenario, num_robots=robots, **env_kwargs)
     if frames is not None and frames > env.cfg.max_steps:
         raise ValueError(f"env_episode: frames={frames} exceeds the scenario's max_steps="
