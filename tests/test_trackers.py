@@ -217,6 +217,38 @@ def test_motion_heading_check_ignores_the_estimate_turning_inside_a_window():
     assert fixes and abs(fixes[0][1]) < 1e-6, fixes
 
 
+def test_motion_heading_check_leaves_a_track_that_misfits_its_odometry_unjudged():
+    """``max_misfit``: a track that is a rotated copy of the odometry is judged as before, one
+    that jumps about it (10 cm white noise on 0.25-0.5 m windows, relative misfit ~1) is not;
+    without the gate the same noisy track is judged, off by up to 17 deg."""
+    from amber_loc.trackers.heading import MotionHeadingCheck
+    err = lambda k: np.radians(60.0)  # noqa: E731
+    clean = _drive(MotionHeadingCheck(max_misfit=0.25), err, 40)
+    assert clean and max(abs(r) for _, r in clean) < 1e-6, clean
+    for seed in range(3):
+        assert not _drive(MotionHeadingCheck(max_misfit=0.25), err, 40, noise=0.1, seed=seed)
+        assert _drive(MotionHeadingCheck(), err, 40, noise=0.1, seed=seed)
+    check = MotionHeadingCheck()
+    _drive(check, err, 5, noise=0.1)
+    assert check._fit(0)[2] > 0.25
+
+
+def test_pgo_options_heading_fit_misfit_is_none_or_positive():
+    for bad in (0, -0.1, True, "0.3", float("nan")):
+        with pytest.raises(ValueError, match="heading_fit_misfit"):
+            PGOOptions(heading_fit_misfit=bad)
+    assert PGOOptions(heading_fit_misfit=0.3).heading_fit_misfit == 0.3
+
+
+def test_pgo_tracker_hands_heading_fit_misfit_to_every_views_check(lab_seq):
+    """The anchor-free lab's single-tag robot-frame views all run the gated fit."""
+    t = PGOTracker(PGOOptions(heading_fit_misfit=0.3))
+    for k in range(3):
+        t.update(lab_seq.frame(k))
+    assert len(t._headings) == len(t.refs)
+    assert all(c.max_misfit == 0.3 for c in t._headings.values())
+
+
 def test_heading_check_fixes_a_wrong_heading_in_the_pgo_tracker(anchored_seq):
     """The PGO tracker started with every heading turned by 120 degrees and a tight heading
     variance: the motion check turns them back once they have travelled ``min_travel``, much

@@ -18,7 +18,16 @@ rotation of the centred tracks (complex numbers):
     s = \\frac{|\\sum_k \\overline{(d_k - \\bar d)}(p_k - \\bar p)|}{\\sum_k |d_k - \\bar d|^2},
 
 and the heading now is :math:`\\theta_0 + \\phi_K`. The fit is judged when the scale :math:`s` is
-0.6 to 1.5 (not a wheel slip, a push or an estimate still converging); when the fitted heading
+0.6 to 1.5 (not a wheel slip, a push or an estimate still converging) and, with ``max_misfit``,
+when the track is a rotated copy of the odometry, its relative misfit
+
+.. math::
+    m = \\sqrt{\\frac{\\sum_k |(p_k - \\bar p) - s e^{i\\theta_0}(d_k - \\bar d)|^2}
+                     {\\sum_k |d_k - \\bar d|^2}}
+
+at most ``max_misfit`` (a track that jumps about its rotated odometry fits some rotation, but
+not one to trust: in the anchor-free lab's control loop, robot-frame fits with m above 0.3
+turned a heading the wrong way more often than the right one); when the fitted heading
 differs from the estimate by more than the error bound, :meth:`MotionHeadingCheck.update`
 returns the difference (NaN where there is none), and the window restarts. A robot whose
 heading no fit has confirmed yet (since its start, :meth:`restart`) is judged sooner
@@ -50,14 +59,18 @@ class MotionHeadingCheck(OdometryWindows):
         max_error: heading mismatch (rad) above which a confirmed heading is corrected.
         max_age: a window older than this (s) restarts unjudged (slow or stopped robots).
         unsure_travel, unsure_error: the same for a robot no fit has confirmed yet.
+        max_misfit: a fit whose relative misfit (module docstring) exceeds it is not judged
+            (``None``: every fit is).
     """
 
     def __init__(self, min_travel: float = 0.5, max_error: float = np.radians(20.0),
                  max_age: float = 8.0, unsure_travel: float = 0.25,
-                 unsure_error: float = np.radians(10.0)) -> None:
+                 unsure_error: float = np.radians(10.0), max_misfit: float | None = None
+                 ) -> None:
         super().__init__(max_age)
         self.min_travel, self.max_error = min_travel, max_error
         self.unsure_travel, self.unsure_error = unsure_travel, unsure_error
+        self.max_misfit = max_misfit
 
     def _resize(self, n: int) -> None:
         super()._resize(n)
@@ -73,12 +86,15 @@ class MotionHeadingCheck(OdometryWindows):
         if unconfirm:
             self.confirmed[np.arange(self.size) if robots is None else robots] = False
 
-    def _fit(self, i: int) -> tuple[float, float]:
-        """(heading now, scale) of robot ``i``'s window (see the module docstring)."""
+    def _fit(self, i: int) -> tuple[float, float, float]:
+        """(heading now, scale, relative misfit) of robot ``i``'s window (module docstring)."""
         p3, d, _ = self.window(i)
-        z = track_rotation(p3[:, 0] + 1j * p3[:, 1], d)
-        den = float(np.sum(np.abs(d - d.mean()) ** 2))
-        return float(np.angle(z)) + float(self.phi[i]), abs(z) / max(den, 1e-12)
+        p = p3[:, 0] + 1j * p3[:, 1]
+        z = track_rotation(p, d)
+        den = max(float(np.sum(np.abs(d - d.mean()) ** 2)), 1e-12)
+        res = (p - p.mean()) - (z / den) * (d - d.mean())
+        misfit = float(np.sqrt(np.sum(np.abs(res) ** 2) / den))
+        return float(np.angle(z)) + float(self.phi[i]), abs(z) / den, misfit
 
     def update(self, poses: np.ndarray, frame: MeasurementFrame, dt: float) -> np.ndarray:
         """Add the last estimate ``poses`` (N, 4) to the windows and judge the ready ones, then
@@ -89,8 +105,9 @@ class MotionHeadingCheck(OdometryWindows):
         ready = np.abs(self.odo) >= np.where(self.confirmed, self.min_travel, self.unsure_travel)
         for j in np.flatnonzero(ready):
             i = int(j)
-            heading, scale = self._fit(i)
-            if not 0.6 < scale < 1.5:
+            heading, scale, misfit = self._fit(i)
+            if not 0.6 < scale < 1.5 or (self.max_misfit is not None
+                                         and misfit > self.max_misfit):
                 continue
             err = float(_wrap(heading - poses[i, 3]))
             if abs(err) > (self.max_error if self.confirmed[i] else self.unsure_error):
@@ -111,8 +128,8 @@ class ViewHeadingCheck(MotionHeadingCheck):
     the judged robot) barely see. Heading corrections are differences, the same in both frames.
     """
 
-    def __init__(self, ref: int, **kwargs: float) -> None:
-        super().__init__(**kwargs)
+    def __init__(self, ref: int, max_misfit: float | None = None, **kwargs: float) -> None:
+        super().__init__(max_misfit=max_misfit, **kwargs)
         self.ref = ref
         self.origin, self.theta = 0j, 0.0
 

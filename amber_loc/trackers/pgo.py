@@ -54,6 +54,9 @@ solved in ONE batched Levenberg-Marquardt call):
    single-tag robots too, ``view_heading_check`` (off) in every robot-frame view
    (:class:`~.heading.ViewHeadingCheck`; lab-los / lab-nlos, test + 12 extra trajectories:
    PGO 0.987 / 1.083 -> 0.845 / 1.011 m; with two tags, sim-spiral, mixed; README);
+   ``heading_fit_misfit`` (off: ``None``) leaves unjudged a motion fit whose track is no
+   rotated copy of the odometry (relative misfit above it, :class:`~.heading.MotionHeadingCheck`;
+   README "Session 22" in the loop section);
    ``range_odometry`` (on) in single-tag robot-frame views whose robots all report
    odometry: every 5 frames a window of up to ``range_odometry_frames`` frames of ranges,
    dead-reckoned tracks and anonymous detections places each robot relative to the
@@ -178,6 +181,7 @@ class PGOOptions(Checked):
     majority_consensus: bool = True
     view_heading_check: bool = False
     single_tag_heading_check: bool = True
+    heading_fit_misfit: float | None = None
     range_odometry: bool = True
     range_odometry_frames: int = num(50, 4, integer=True)
     soft_orientation: bool = True
@@ -200,8 +204,11 @@ class PGOOptions(Checked):
                      "soft_orientation", "range_association"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
-        if self.gate_sigma is not None and not self.gate_sigma > 0:
-            raise ValueError(f"PGOOptions.gate_sigma={self.gate_sigma!r} must be > 0 or None")
+        for name in ("gate_sigma", "heading_fit_misfit"):
+            x = getattr(self, name)
+            if x is not None and (isinstance(x, bool) or not isinstance(x, int | float)
+                                  or not 0 < x < np.inf):
+                raise ValueError(f"PGOOptions.{name}={x!r}; allowed None or a number > 0")
         m = self.revote_margin
         if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m < 1):
             raise ValueError(f"PGOOptions.revote_margin={m!r}; allowed None or an int >= 1")
@@ -626,7 +633,9 @@ class PGOTracker:
                 continue
             check = self._headings.get(v)
             if check is None:
-                check = MotionHeadingCheck() if ref == REF_MAP else ViewHeadingCheck(int(ref))
+                fit = self.opt.heading_fit_misfit
+                check = MotionHeadingCheck(max_misfit=fit) if ref == REF_MAP else \
+                    ViewHeadingCheck(int(ref), max_misfit=fit)
                 self._headings[v] = check
             if not self.alive[v]:
                 check.restart(self.poses[v])
