@@ -69,12 +69,12 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     _load("quickstart").main(robots=3, steps=5)
     _load("scripted_formation").main(robots=3, steps=5, out=str(tmp_path / "f.gif"))
     rows = _load("loop_headings").main(episodes=1, steps=5, methods="pgo")
+    assert 0.0 <= rows["pgo"]["yaw_over_30deg"] <= 1.0
     res = _load("heading_corrections").main(episodes=1, steps=40, tracker="pgo",
                                             json_path=str(tmp_path / "hc.json"))
     assert len(res["success"]) == 1 and len(res["counts"]) == 8
     assert sum(r["n"] for r in res["counts"]) > 0  # 40 frames of the lab set some headings
     assert all(r["helpful"] + r["harmful"] <= r["n"] for r in res["counts"])
-    assert 0.0 <= rows["pgo"]["yaw_over_30deg"] <= 1.0
     out = tmp_path / "extra.json"
     rows = _load("extra_trajectories").main(scenes="square", count=2, frames=6,
                                             variants="pgo;pgo:revote_margin=null",
