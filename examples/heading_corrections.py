@@ -16,11 +16,12 @@ tracker's private steps (a diagnostic, not an API)::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
 import numpy as np
+
+from amber_env.atomic import write_json
 
 STEPS = ("_check_headings", "_vote_uncertain_yaws")
 
@@ -86,8 +87,7 @@ def main(episodes: int = 20, seed: int = 3000, tracker: str = "anyamber", robots
                   f"{r['frames']:5s} n={r['n']:4d} helpful={r['helpful']:4d} "
                   f"harmful={r['harmful']:4d}")
     if json_path:
-        with open(json_path, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json(out, json_path, indent=1)
     return out
 
 
