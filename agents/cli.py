@@ -130,6 +130,7 @@ def add_agent_commands(sub: Any, bench_sub: Any) -> None:
     bl.add_argument("--robots", type=int, default=8)
     bl.add_argument("--tracker", default="pgo")
     bl.add_argument("--scenario", default="cluttered_lab")
-    bl.add_argument("--seconds", type=float, default=3.0)
+    bl.add_argument("--seconds", type=float, default=None,
+                    help="timed rounds of this many seconds (default: whole episodes)")
     bl.add_argument("--repeats", type=int, default=3)
     bl.set_defaults(func=_cmd_bench_loop)

@@ -1,11 +1,12 @@
 """Validated frozen dataclasses: allowed ranges and choices declared on the fields.
 
-``num(default, lo, hi, lo_open=..., integer=..., finite=...)`` and ``choice(default, *choices)``
-declare a field's allowed values in its metadata; a dataclass deriving from :class:`Checked`
-checks every such field after ``__init__`` (``ValueError`` naming ``Class.field=value`` and what
-is allowed) and then calls its own ``_check`` for cross-field rules. Every configuration
-dataclass of the project uses this one mechanism (``amber_env.config``, the training configs,
-the tracker options and ``agents.config.TrainConfig``).
+``num(default, lo, hi, lo_open=..., integer=..., finite=..., optional=...)``,
+``flag(default)`` and ``choice(default, *choices)`` declare a field's allowed values in its
+metadata; a dataclass deriving from :class:`Checked` checks every such field after
+``__init__`` (``ValueError`` naming ``Class.field=value`` and what is allowed) and then calls
+its own ``_check`` for cross-field rules. Every configuration dataclass of the project uses
+this one mechanism (``amber_env.config``, the training configs, the tracker options and
+``agents.config.TrainConfig``).
 """
 
 from __future__ import annotations
@@ -15,15 +16,23 @@ import math
 from dataclasses import field
 from typing import Any
 
-__all__ = ["num", "choice", "Checked", "check_field"]
+__all__ = ["num", "flag", "choice", "Checked", "check_field"]
 
 
-def num(default: float, lo: float | None = None, hi: float | None = None, *,
-        lo_open: bool = False, integer: bool = False, finite: bool = False) -> Any:
+def num(default: float | None, lo: float | None = None, hi: float | None = None, *,
+        lo_open: bool = False, integer: bool = False, finite: bool = False,
+        optional: bool = False) -> Any:
     """A numeric field with an inclusive (or left-open) allowed range; ``integer``: ints only
-    (no bools); ``finite``: no infinity (otherwise ``inf`` passes a range without ``hi``)."""
+    (no bools); ``finite``: no infinity (otherwise ``inf`` passes a range without ``hi``);
+    ``optional``: ``None`` is allowed too (a switched-off setting)."""
     return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open,
-                                            "integer": integer, "finite": finite})
+                                            "integer": integer, "finite": finite,
+                                            "optional": optional})
+
+
+def flag(default: bool) -> Any:
+    """A field that must be a bool (not 0 / 1, not a string such as ``"yes"``)."""
+    return field(default=default, metadata={"flag": True})
 
 
 def choice(default: str, *choices: str) -> Any:
@@ -49,11 +58,14 @@ def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
     if "choices" in meta and value not in meta["choices"]:
         raise ValueError(f"{owner}.{f.name}={value!r} is not allowed; choose one of "
                          f"{list(meta['choices'])}")
-    if "lo" not in meta:
+    if meta.get("flag") and not isinstance(value, bool):
+        raise ValueError(f"{owner}.{f.name}={value!r} must be a bool (true or false)")
+    if "lo" not in meta or (value is None and meta.get("optional")):
         return
     kind = int if meta.get("integer") else (int, float)
     if isinstance(value, bool) or not isinstance(value, kind):
-        raise ValueError(f"{owner}.{f.name}={value!r} must be "
+        none = "None or " if meta.get("optional") else ""
+        raise ValueError(f"{owner}.{f.name}={value!r} must be {none}"
                          f"{'an integer' if meta.get('integer') else 'a number'}")
     lo, hi = meta["lo"], meta["hi"]
     bad = not math.isfinite(value) and (value != math.inf or meta.get("finite", False))
@@ -63,5 +75,6 @@ def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
         left = "(" if meta["lo_open"] else "["
         right = "inf)" if hi is None and meta.get("finite") else \
             f"{hi if hi is not None else 'inf'}]"
-        raise ValueError(f"{owner}.{f.name}={value!r} is out of range; allowed {left}"
+        none = "None or " if meta.get("optional") else ""
+        raise ValueError(f"{owner}.{f.name}={value!r} is out of range; allowed {none}{left}"
                          f"{lo if lo is not None else '-inf'}, {right}")

@@ -27,7 +27,6 @@ Studies (``--study``):
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -36,6 +35,8 @@ from unittest import mock
 
 import numpy as np
 import torch
+
+from amber_env.atomic import write_json
 
 STUDIES = ("start", "labels", "in-loop", "breakdown", "loop-speed", "reorient")
 
@@ -327,7 +328,7 @@ def study_loop_speed(robots: str, seconds: float, repeats: int,
         for r in range(repeats):
             for on in values:
                 rates[on].append(_rate(envs[on], actions,
-                                       seconds if setting == "labels" else None, r))
+                                       seconds if setting == "labels" else None, r)[0])
         on, off = values
         rows.append({"robots": n, "setting": f"{field}={on} vs {off}",
                      f"{setting}_on_steps_per_s": float(np.median(rates[on])),
@@ -367,9 +368,8 @@ def main(study: str = "start", scene: str = "lab-los", count: int = 12, frames: 
             row["mean_rmse_m"] = float(np.mean(row["rmse_m"]))
         print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
                if not isinstance(v, list)})
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps({"study": study, "results": rows}, indent=1))
+    if json_path:  # atomically, as the CLI writes its JSON
+        write_json({"study": study, "results": rows}, json_path, indent=1)
     return rows
 
 

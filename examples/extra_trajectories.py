@@ -15,12 +15,12 @@ anyamber:path=out/finetuned/{scene}-anyamber.pt"
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from amber_env.atomic import write_json
 
 
 def trajectories(scene: str, count: int, frames: int, skip: int = 0) -> list[Any]:
@@ -89,9 +89,8 @@ def main(scenes: str = "lab-los,lab-nlos", count: int = 3, frames: int = 250,
                   + ("  segments " + " ".join(f"{a}-{b}: {r:.3f}" for (a, b), r in
                                              zip(row["segments"], row["segment_rmse_m"]))
                      if cuts else ""), flush=True)
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps({"results": rows}, indent=2) + "\n")
+    if json_path:  # atomically, as the CLI writes its JSON
+        write_json({"results": rows}, json_path)
     return rows
 
 

@@ -234,6 +234,22 @@ def test_cli_train_evaluate_and_bench_loop(tmp_path):
     assert cli_main(["train", "--config", "nope-not-a-config"]) == 2
 
 
+def test_bench_loop_rounds_are_whole_episodes_by_default():
+    """``amber bench loop``'s default round is one whole episode: the plain and the wrapped env,
+    stepped with the same actions from the same seed, cover the same steps (the wrapper changes
+    observations only), which a timed round would not; bad sizes raise."""
+    from agents.bench import run_loop_bench
+    res = run_loop_bench(robots=2, tracker="oracle", repeats=2)
+    plain, wrapped = res["results"]
+    assert res["round"] == "episode" and res["seconds"] is None
+    assert plain["steps"] == wrapped["steps"] and min(plain["steps"]) > 1
+    assert len(wrapped["rounds"]) == 2 and res["ratio_wrapped_over_plain"] > 0
+    with pytest.raises(ValueError, match="seconds"):
+        run_loop_bench(robots=2, tracker="oracle", seconds=0.0)
+    with pytest.raises(ValueError, match="repeats"):
+        run_loop_bench(robots=2, tracker="oracle", repeats=0)
+
+
 def test_scripted_baseline_policy_runs_on_estimates():
     """``--policy scripted``: the scripted controller on the wrapper's observations; ground
     truth holds the formation better than a 1 m noisy belief."""

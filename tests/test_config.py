@@ -32,6 +32,27 @@ def test_invalid_config_raises_naming_field_value_and_range(kw, words):
         assert w in str(err.value), (w, str(err.value))
 
 
+@pytest.mark.parametrize("kw, words", [
+    (dict(gate_sigma=0.0), ["gate_sigma", "0.0", "None or (0.0, inf)"]),
+    (dict(gate_sigma=float("inf")), ["gate_sigma", "inf"]),
+    (dict(heading_fit_misfit="x"), ["heading_fit_misfit", "'x'", "None or a number"]),
+    (dict(revote_margin=1.5), ["revote_margin", "1.5", "None or an integer"]),
+    (dict(revote_margin=0), ["revote_margin", "None or [1, inf]"]),
+    (dict(range_odometry="yes"), ["range_odometry", "'yes'", "bool"]),
+    (dict(robust=1), ["robust", "1", "bool"]),
+])
+def test_flags_and_optional_numbers_are_checked(kw, words):
+    """``amber_env.checked.flag`` takes bools only (not 1, not "yes"); ``num(...,
+    optional=True)`` takes None or a number in range; both name field, value and rule."""
+    from amber_loc.trackers.pgo import PGOOptions
+    with pytest.raises(ValueError) as err:
+        PGOOptions(**kw)
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert PGOOptions(gate_sigma=None, revote_margin=None, heading_fit_misfit=0.25,
+                      robust=False).gate_sigma is None
+
+
 def test_unknown_scenario_lists_the_known_ones():
     with pytest.raises(ValueError, match="cluttered_lab"):
         swarm_v0.parallel_env("no_such_scene")

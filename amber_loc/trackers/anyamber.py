@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from amber_env.checked import Checked, choice, num
+from amber_env.checked import Checked, choice, flag, num
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from ..model import AnyAmberModel
@@ -114,38 +114,29 @@ class AnyAmberOptions(Checked):
             (:class:`~amber_loc.trackers.pgo.PGOOptions`).
     """
 
-    gru: bool = True
-    cpgo: bool = True
-    egat: bool = True
-    rpgo: bool = True
+    gru: bool = flag(True)
+    cpgo: bool = flag(True)
+    egat: bool = flag(True)
+    rpgo: bool = flag(True)
     cpgo_iterations: int = num(3, 1, integer=True)
     rpgo_iterations: int = num(5, 1, integer=True)
     settle_frames: int = num(5, 0, integer=True)
     range_sigma_floor: float = num(0.03, 0.0, lo_open=True, finite=True)
     egat_var_floor: float = num(1e-3, 0.0, lo_open=True, finite=True)
-    egat_range_sigma: float | None = 0.1
+    egat_range_sigma: float | None = num(0.1, 0.0, lo_open=True, finite=True, optional=True)
     range_mode: str = choice("raw", "filtered", "raw")
     raw_gate: float = num(3.0, 0.0, lo_open=True)
-    raw_gate_noise: bool = True
-    egat_observed_only: bool = True
-    egat_gate: float | None = None
+    raw_gate_noise: bool = flag(True)
+    egat_observed_only: bool = flag(True)
+    egat_gate: float | None = num(None, 0.0, lo_open=True, finite=True, optional=True)
     rpgo_prior: str = choice("map-fused", "egat", "fused", "map-fused")
-    fuse_single_tag: bool = True
+    fuse_single_tag: bool = flag(True)
     pgo: PGOOptions = field(default_factory=PGOOptions)
 
     def _check(self) -> None:
-        for name in ("gru", "cpgo", "egat", "rpgo", "egat_observed_only", "fuse_single_tag",
-                     "raw_gate_noise"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"AnyAmberOptions.{name}={getattr(self, name)!r} must be a bool")
         if not (self.cpgo or self.egat or self.rpgo):
             raise ValueError("AnyAmberOptions: cpgo, egat and rpgo are all False; at least one "
                              "estimation stage must run")
-        for name in ("egat_range_sigma", "egat_gate"):
-            v = getattr(self, name)
-            if v is not None and not (isinstance(v, int | float) and not isinstance(v, bool)
-                                      and 0 < v < float("inf")):
-                raise ValueError(f"AnyAmberOptions.{name}={v!r}; allowed None or a number > 0")
         if not isinstance(self.pgo, PGOOptions):
             raise ValueError(f"AnyAmberOptions.pgo must be a PGOOptions, got {type(self.pgo)}")
 

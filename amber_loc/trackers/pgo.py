@@ -93,7 +93,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from amber_env.checked import Checked, choice, num
+from amber_env.checked import Checked, choice, flag, num
 from amber_env.geometry import body_to_world, wrap_angle
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
@@ -159,7 +159,7 @@ class PGOOptions(Checked):
     iterations: int = num(10, 1, integer=True)
     association: str = "nearest"
     cos_threshold: float = num(0.99, 0.0, 1.0, lo_open=True)
-    decentralized: bool = True
+    decentralized: bool = flag(True)
     q_vel: float = num(0.1, 0.0, finite=True)
     q_yaw: float = num(0.1, 0.0, finite=True)
     q_walk: float = num(1.0, 0.0, finite=True)
@@ -167,28 +167,29 @@ class PGOOptions(Checked):
     init_sigma: tuple[float, float] = (2.0, 3.14)
     divergence_cost: float = num(50.0, 0.0, lo_open=True, finite=True)
     reinit_gap: float = num(2.5, 0.0, lo_open=True, finite=True)
-    resolve: bool = False
-    mirror_check: bool = True
+    resolve: bool = flag(False)
+    mirror_check: bool = flag(True)
     method: str = choice("lm", "lm", "gauss_newton")
-    robust: bool = True
-    gate_sigma: float | None = 4.0
+    robust: bool = flag(True)
+    gate_sigma: float | None = num(4.0, 0.0, lo_open=True, finite=True, optional=True)
     gate_frames: str = choice("map", "map", "all")
     lost_frames: int = num(3, 1, integer=True)
-    heading_check: bool = True
-    plane_mirror_check: bool = True
-    view_consensus: bool = True
-    cost_consensus: bool = True
-    majority_consensus: bool = True
-    view_heading_check: bool = False
-    single_tag_heading_check: bool = True
-    heading_fit_misfit: float | None = None
-    range_odometry: bool = True
+    heading_check: bool = flag(True)
+    plane_mirror_check: bool = flag(True)
+    view_consensus: bool = flag(True)
+    cost_consensus: bool = flag(True)
+    majority_consensus: bool = flag(True)
+    view_heading_check: bool = flag(False)
+    single_tag_heading_check: bool = flag(True)
+    heading_fit_misfit: float | None = num(None, 0.0, lo_open=True, finite=True,
+                                           optional=True)
+    range_odometry: bool = flag(True)
     range_odometry_frames: int = num(50, 4, integer=True)
-    soft_orientation: bool = True
-    range_association: bool = True
-    revote_margin: int | None = 2
+    soft_orientation: bool = flag(True)
+    range_association: bool = flag(True)
+    revote_margin: int | None = num(2, 1, integer=True, optional=True)
     revote_frames: int = num(2, 1, integer=True)
-    revote_reference: bool = False
+    revote_reference: bool = flag(False)
     warmup_frames: int = num(5, 0, integer=True)
     start_rank: int = num(0, 0, 7, integer=True)
     start_hypotheses: int = num(6, 1, 8, integer=True)
@@ -197,21 +198,6 @@ class PGOOptions(Checked):
     joint_prior: str = choice("none", "none", "ring", "weak", "all")
 
     def _check(self) -> None:
-        for name in ("decentralized", "resolve", "mirror_check", "robust", "heading_check",
-                     "plane_mirror_check", "view_consensus", "cost_consensus",
-                     "majority_consensus", "revote_reference",
-                     "view_heading_check", "single_tag_heading_check", "range_odometry",
-                     "soft_orientation", "range_association"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"PGOOptions.{name}={getattr(self, name)!r} must be a bool")
-        for name in ("gate_sigma", "heading_fit_misfit"):
-            x = getattr(self, name)
-            if x is not None and (isinstance(x, bool) or not isinstance(x, int | float)
-                                  or not 0 < x < np.inf):
-                raise ValueError(f"PGOOptions.{name}={x!r}; allowed None or a number > 0")
-        m = self.revote_margin
-        if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m < 1):
-            raise ValueError(f"PGOOptions.revote_margin={m!r}; allowed None or an int >= 1")
         s = self.init_sigma
         if len(s) != 2 or not all(isinstance(x, int | float) and 0 < x < np.inf for x in s):
             raise ValueError(f"PGOOptions.init_sigma={s!r}; allowed (position m, yaw rad), "
