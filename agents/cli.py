@@ -82,7 +82,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     res = evaluate(args.policy or DEFAULT_POLICY, _split(args.trackers), episodes=args.episodes,
                    robots=robots, scenario=args.scenario, seed=args.seed,
                    max_steps=args.max_steps, progress=not args.quiet,
-                   env=parse_env_overrides(args.env or []))
+                   env=parse_env_overrides(args.env or []), workers=args.workers)
     if args.plots:
         plot_results(res, args.plots)
     _write_json(res, args.json)
@@ -118,6 +118,8 @@ def add_agent_commands(sub: Any, bench_sub: Any) -> None:
     e.add_argument("--scenario", default="cluttered_lab")
     e.add_argument("--seed", type=int, default=1000, help="episode i uses seed + i")
     e.add_argument("--max-steps", type=int, default=None)
+    e.add_argument("--workers", type=int, default=1,
+                   help="processes for the episodes (the same results; default 1)")
     e.add_argument("--env", action="append", metavar="KEY=VALUE",
                    help="env config override by dotted path, repeatable "
                         "(e.g. task.feasible_turns=false)")

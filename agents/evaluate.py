@@ -18,6 +18,11 @@ Episodes run in the scenario's own length (``max_steps`` of the scenario file, 4
 baseline controller of :mod:`amber_env.scripted`).
 
 Tracker specs: a name (``pgo``) or a name with options ``noisy-oracle:sigma_m=0.5:sigma_yaw=0.1``.
+
+``workers > 1`` runs the episodes in that many processes (spawned, one thread each), every
+worker on its own env built exactly as the serial run builds it. An episode's outcome depends
+only on its seed (``reset(seed=...)`` reseeds the env, its noise models and the tracker, tested),
+so the results are those of ``workers=1``, episode for episode; only ``wall_s`` changes.
 """
 
 from __future__ import annotations
@@ -235,25 +240,89 @@ def _run(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper, sp
     return _summarize(runner, spec, robots, rows)
 
 
+def _episodes(policy: str | Path, scenario: str, robots: int, spec: str, seed: int,
+              max_steps: int | None, env: dict[str, Any] | None,
+              seeds: list[int]) -> list[dict[str, float]]:
+    """A worker of :func:`evaluate`: the episodes ``seeds`` on an env built as the serial run
+    builds it (``seed`` the wrapper's construction seed)."""
+    import torch
+    torch.set_num_threads(1)
+    runner = load_policy(policy)
+    wrapped = _make_env(runner, scenario, robots, spec, seed, max_steps, env)
+    return [run_episode(runner, wrapped, s) for s in seeds]
+
+
+def _run_parallel(pool: Any, policy: str | Path, runner: PolicyRunner | ScriptedRunner,
+                  scenario: str, robots: int, spec: str, episodes: int, seed: int,
+                  max_steps: int | None, env: dict[str, Any] | None,
+                  workers: int) -> dict[str, Any]:
+    """:func:`_run` with the episodes dealt round-robin to ``workers`` processes of ``pool``,
+    the rows put back in seed order."""
+    seeds = [seed + e for e in range(episodes)]
+    parts = [seeds[w::workers] for w in range(workers) if seeds[w::workers]]
+    futures = [pool.submit(_episodes, policy, scenario, robots, spec, seed, max_steps, env, p)
+               for p in parts]
+    by_seed: dict[int, dict[str, float]] = {}
+    for part, fut in zip(parts, futures, strict=True):
+        by_seed.update(zip(part, fut.result(), strict=True))
+    return _summarize(runner, spec, robots, [by_seed[s] for s in seeds])
+
+
+def _pool(workers: int) -> Any:
+    """A process pool of ``workers`` spawned processes (None for one worker)."""
+    if workers == 1:
+        return None
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+
+
 def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
              robots: list[int] | None = None, scenario: str = "cluttered_lab", seed: int = 1000,
              max_steps: int | None = None, progress: bool = False,
-             env: dict[str, Any] | None = None) -> dict[str, Any]:
+             env: dict[str, Any] | None = None, workers: int = 1) -> dict[str, Any]:
     """Evaluate ``policy`` under every tracker spec and robot count; see the module doc.
-    ``env``: env config overrides by dotted path (``{"task.feasible_turns": False}``)."""
+    ``env``: env config overrides by dotted path (``{"task.feasible_turns": False}``);
+    ``workers``: processes for the episodes (the same results, see the module doc)."""
     import torch
     torch.set_num_threads(1)
     if episodes < 1:
         raise ValueError(f"episodes={episodes!r} must be >= 1")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers={workers!r} must be an integer >= 1 (processes for the "
+                         "episodes; 1 runs them in this process)")
     if not trackers:
         raise ValueError("trackers must name at least one tracker")
     runner = load_policy(policy)
+    workers = min(workers, episodes)
+    pool = _pool(workers)
+    try:
+        results = _evaluate_all(policy, runner, trackers, episodes, robots or [4], scenario,
+                                seed, max_steps, progress, env, pool, workers)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    out: dict[str, Any] = {"scenario": scenario, "seed": seed, "results": results}
+    if env:
+        out["env_overrides"] = dict(env)
+    return out
+
+
+def _evaluate_all(policy: str | Path, runner: PolicyRunner | ScriptedRunner, trackers: list[str],
+                  episodes: int, robots: list[int], scenario: str, seed: int,
+                  max_steps: int | None, progress: bool, env: dict[str, Any] | None,
+                  pool: Any, workers: int) -> list[dict[str, Any]]:
+    """The summary rows of :func:`evaluate`, robot count by robot count, tracker by tracker."""
     results = []
-    for n in robots or [4]:
+    for n in robots:
         for spec in trackers:
             t0 = time.perf_counter()
-            res = _run(runner, _make_env(runner, scenario, n, spec, seed, max_steps, env), spec,
-                       n, episodes, seed)
+            if pool is None:
+                res = _run(runner, _make_env(runner, scenario, n, spec, seed, max_steps, env),
+                           spec, n, episodes, seed)
+            else:
+                res = _run_parallel(pool, policy, runner, scenario, n, spec, episodes, seed,
+                                    max_steps, env, workers)
             res["wall_s"] = time.perf_counter() - t0
             results.append(res)
             if progress:
@@ -261,10 +330,7 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
                       f"{res['success_rate']:.2f} [{res['success_ci95'][0]:.2f}, "
                       f"{res['success_ci95'][1]:.2f}] return={res['return']:.1f} "
                       f"rmse={res['rmse_m']:.3f} m ({res['wall_s']:.0f} s)", flush=True)
-    out: dict[str, Any] = {"scenario": scenario, "seed": seed, "results": results}
-    if env:
-        out["env_overrides"] = dict(env)
-    return out
+    return results
 
 
 def plot_results(res: dict[str, Any], out_dir: str | Path) -> list[Path]:

@@ -250,6 +250,21 @@ def test_bench_loop_rounds_are_whole_episodes_by_default():
         run_loop_bench(robots=2, tracker="oracle", repeats=0)
 
 
+def test_evaluate_with_workers_gives_the_serial_results():
+    """``evaluate(workers=2)``: episodes in two spawned processes give the serial run's rows,
+    episode for episode (an episode depends only on its seed); bad counts raise."""
+    kw = dict(episodes=3, robots=[2], max_steps=25, seed=7)
+    serial = evaluate("scripted", ["pgo", "noisy-oracle"], **kw)
+    parallel = evaluate("scripted", ["pgo", "noisy-oracle"], workers=2, **kw)
+    for a, b in zip(serial["results"], parallel["results"], strict=True):
+        a.pop("wall_s"), b.pop("wall_s")
+        assert a == b
+    assert serial["results"][0]["rmse_m"] > 0  # a tracker that errs: the check can fail
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="workers"):
+            evaluate("scripted", ["pgo"], workers=bad, **kw)
+
+
 def test_scripted_baseline_policy_runs_on_estimates():
     """``--policy scripted``: the scripted controller on the wrapper's observations; ground
     truth holds the formation better than a 1 m noisy belief."""
