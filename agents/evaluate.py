@@ -333,6 +333,12 @@ def _evaluate_all(policy: str | Path, runner: PolicyRunner | ScriptedRunner, tra
     return results
 
 
+def _bar_label(row: dict[str, Any], with_policy: bool) -> str:
+    """A bar's label: the tracker spec one option a line, the robots (and the policy)."""
+    head = f"{row['policy']}\n" if with_policy else ""
+    return f"{head}{row['tracker'].replace(':', chr(10))}\n({row['robots']} robots)"
+
+
 def plot_results(res: dict[str, Any], out_dir: str | Path) -> list[Path]:
     """``success_vs_tracker.png`` and, with several robot counts, ``success_vs_robots.png``."""
     import matplotlib
@@ -342,15 +348,16 @@ def plot_results(res: dict[str, Any], out_dir: str | Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     rows = res["results"]
     paths = []
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    labels = [f"{r['tracker']}\n({r['robots']} robots)" for r in rows]
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(rows)), 4.0))
+    labels = [_bar_label(r, len(policies) > 1) for r in rows]
     y = np.array([r["success_rate"] for r in rows])
     err = np.abs(np.array([r["success_ci95"] for r in rows]).T - y)
     ax.bar(range(len(rows)), y, yerr=err, capsize=4, color="tab:blue")
     ax.set_xticks(range(len(rows)), labels, fontsize=7)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% Wilson CI)")
-    ax.set_title(f"policy {rows[0]['policy']}")
+    ax.set_title(f"policy {', '.join(policies)}")
     fig.tight_layout()
     paths.append(out / "success_vs_tracker.png")
     fig.savefig(paths[-1], dpi=120)
