@@ -66,10 +66,10 @@ def run_loop_bench(robots: int = 8, tracker: str = "pgo", seconds: float | None 
     rates: dict[str, list[float]] = {"plain": [], "wrapped": []}
     steps: dict[str, list[int]] = {"plain": [], "wrapped": []}
     for r in range(repeats):
-        for name, env in (("plain", plain), ("wrapped", wrapped)):
+        for system, env in (("plain", plain), ("wrapped", wrapped)):
             rate, n = _rate(env, actions, seconds, r)
-            rates[name].append(rate)
-            steps[name].append(n)
+            rates[system].append(rate)
+            steps[system].append(n)
     med = {k: float(np.median(v)) for k, v in rates.items()}
     return {"scenario": scenario, "robots": robots, "tracker": tracker, "seconds": seconds,
             "round": "episode" if seconds is None else "timed", "repeats": repeats,
