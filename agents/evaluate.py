@@ -230,42 +230,37 @@ def validate(runner: PolicyRunner, scenario: str, robots: int, tracker: str,
     :func:`evaluate` (``success_rate``, ``return``, ...)."""
     wrapped = _make_tracker_env(runner, scenario, robots, tracker, dict(tracker_kwargs), seed,
                                 None)
-    return _run(runner, wrapped, tracker, robots, episodes, seed)
+    return _summarize(runner, tracker, robots, _rows(runner, wrapped, _seeds(seed, episodes)))
 
 
-def _run(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper, spec: str,
-         robots: int, episodes: int, seed: int) -> dict[str, Any]:
-    """Episodes ``seed .. seed + episodes - 1`` on ``wrapped``, summarized."""
-    rows = [run_episode(runner, wrapped, seed + e) for e in range(episodes)]
-    return _summarize(runner, spec, robots, rows)
+def _seeds(seed: int, episodes: int) -> list[int]:
+    return [seed + e for e in range(episodes)]
 
 
-def _episodes(policy: str | Path, scenario: str, robots: int, spec: str, seed: int,
-              max_steps: int | None, env: dict[str, Any] | None,
-              seeds: list[int]) -> list[dict[str, float]]:
-    """A worker of :func:`evaluate`: the episodes ``seeds`` on an env built as the serial run
-    builds it (``seed`` the wrapper's construction seed)."""
-    import torch
-    torch.set_num_threads(1)
-    runner = load_policy(policy)
-    wrapped = _make_env(runner, scenario, robots, spec, seed, max_steps, env)
+def _rows(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper,
+          seeds: list[int]) -> list[dict[str, float]]:
     return [run_episode(runner, wrapped, s) for s in seeds]
 
 
-def _run_parallel(pool: Any, policy: str | Path, runner: PolicyRunner | ScriptedRunner,
-                  scenario: str, robots: int, spec: str, episodes: int, seed: int,
-                  max_steps: int | None, env: dict[str, Any] | None,
-                  workers: int) -> dict[str, Any]:
-    """:func:`_run` with the episodes dealt round-robin to ``workers`` processes of ``pool``,
-    the rows put back in seed order."""
-    seeds = [seed + e for e in range(episodes)]
+def _episodes(policy: str | Path, make: tuple, seeds: list[int]) -> list[dict[str, float]]:
+    """A worker of :func:`evaluate`: the episodes ``seeds`` on an env built from ``make``
+    (:func:`_make_env`'s arguments after the runner) as the serial run builds it."""
+    import torch
+    torch.set_num_threads(1)
+    runner = load_policy(policy)
+    return _rows(runner, _make_env(runner, *make), seeds)
+
+
+def _parallel_rows(pool: Any, workers: int, policy: str | Path, make: tuple,
+                   seeds: list[int]) -> list[dict[str, float]]:
+    """:func:`_episodes` with ``seeds`` dealt round-robin to ``workers`` processes of
+    ``pool``; the rows in seed order."""
     parts = [seeds[w::workers] for w in range(workers) if seeds[w::workers]]
-    futures = [pool.submit(_episodes, policy, scenario, robots, spec, seed, max_steps, env, p)
-               for p in parts]
+    futures = [pool.submit(_episodes, policy, make, p) for p in parts]
     by_seed: dict[int, dict[str, float]] = {}
     for part, fut in zip(parts, futures, strict=True):
         by_seed.update(zip(part, fut.result(), strict=True))
-    return _summarize(runner, spec, robots, [by_seed[s] for s in seeds])
+    return [by_seed[s] for s in seeds]
 
 
 def _pool(workers: int) -> Any:
@@ -317,12 +312,11 @@ def _evaluate_all(policy: str | Path, runner: PolicyRunner | ScriptedRunner, tra
     for n in robots:
         for spec in trackers:
             t0 = time.perf_counter()
-            if pool is None:
-                res = _run(runner, _make_env(runner, scenario, n, spec, seed, max_steps, env),
-                           spec, n, episodes, seed)
-            else:
-                res = _run_parallel(pool, policy, runner, scenario, n, spec, episodes, seed,
-                                    max_steps, env, workers)
+            make = (scenario, n, spec, seed, max_steps, env)
+            seeds = _seeds(seed, episodes)
+            rows = (_rows(runner, _make_env(runner, *make), seeds) if pool is None
+                    else _parallel_rows(pool, workers, policy, make, seeds))
+            res = _summarize(runner, spec, n, rows)
             res["wall_s"] = time.perf_counter() - t0
             results.append(res)
             if progress:
