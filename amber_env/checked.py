@@ -1,12 +1,13 @@
 """Validated frozen dataclasses: allowed ranges and choices declared on the fields.
 
-``num(default, lo, hi, lo_open=..., integer=..., finite=..., optional=...)``,
+``num(default, lo, hi, lo_open=..., hi_open=..., integer=..., finite=..., optional=...)``,
 ``flag(default)`` and ``choice(default, *choices)`` declare a field's allowed values in its
-metadata; a dataclass deriving from :class:`Checked` checks every such field after
-``__init__`` (``ValueError`` naming ``Class.field=value`` and what is allowed) and then calls
-its own ``_check`` for cross-field rules. Every configuration dataclass of the project uses
-this one mechanism (``amber_env.config``, the training configs, the tracker options and
-``agents.config.TrainConfig``).
+metadata (``default`` may be ``dataclasses.MISSING``: a required field); a dataclass
+deriving from :class:`Checked` checks every such field after ``__init__`` (``ValueError``
+naming ``Class.field=value`` and what is allowed) and then calls its own ``_check`` for
+cross-field rules. Every configuration dataclass of the project uses this one mechanism
+(``amber_env.config``, the training configs, the tracker options, the network, solver and
+data configs of ``amber_loc`` and ``agents.config.TrainConfig``).
 """
 
 from __future__ import annotations
@@ -19,15 +20,15 @@ from typing import Any
 __all__ = ["num", "flag", "choice", "Checked", "check_field"]
 
 
-def num(default: float | None, lo: float | None = None, hi: float | None = None, *,
-        lo_open: bool = False, integer: bool = False, finite: bool = False,
-        optional: bool = False) -> Any:
-    """A numeric field with an inclusive (or left-open) allowed range; ``integer``: ints only
-    (no bools); ``finite``: no infinity (otherwise ``inf`` passes a range without ``hi``);
-    ``optional``: ``None`` is allowed too (a switched-off setting)."""
+def num(default: Any, lo: float | None = None,
+        hi: float | None = None, *, lo_open: bool = False, hi_open: bool = False,
+        integer: bool = False, finite: bool = False, optional: bool = False) -> Any:
+    """A numeric field with an inclusive (or left- / right-open) allowed range; ``integer``:
+    ints only (no bools); ``finite``: no infinity (otherwise ``inf`` passes a range without
+    ``hi``); ``optional``: ``None`` is allowed too (a switched-off setting)."""
     return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open,
-                                            "integer": integer, "finite": finite,
-                                            "optional": optional})
+                                            "hi_open": hi_open, "integer": integer,
+                                            "finite": finite, "optional": optional})
 
 
 def flag(default: bool) -> Any:
@@ -68,13 +69,16 @@ def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
         raise ValueError(f"{owner}.{f.name}={value!r} must be {none}"
                          f"{'an integer' if meta.get('integer') else 'a number'}")
     lo, hi = meta["lo"], meta["hi"]
-    bad = not math.isfinite(value) and (value != math.inf or meta.get("finite", False))
+    # ints are finite (and math.isfinite overflows on ints beyond the float range)
+    nonfinite = isinstance(value, float) and not math.isfinite(value)
+    bad = nonfinite and (value != math.inf or meta.get("finite", False))
     bad |= lo is not None and (value <= lo if meta["lo_open"] else value < lo)
-    bad |= hi is not None and value > hi
+    hi_open = meta.get("hi_open", False)
+    bad |= hi is not None and (value >= hi if hi_open else value > hi)
     if bad:
         left = "(" if meta["lo_open"] else "["
         right = "inf)" if hi is None and meta.get("finite") else \
-            f"{hi if hi is not None else 'inf'}]"
+            f"{hi if hi is not None else 'inf'}{')' if hi_open else ']'}"
         none = "None or " if meta.get("optional") else ""
         raise ValueError(f"{owner}.{f.name}={value!r} is out of range; allowed {none}{left}"
                          f"{lo if lo is not None else '-inf'}, {right}")

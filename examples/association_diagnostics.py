@@ -63,7 +63,8 @@ def _tracker(bias: float, truth_frames: int = 0, **opts: Any):
     class Probe(PGOTracker):
         def reset(self) -> None:
             super().reset()
-            self.frames, self.pairs = 0, []
+            self.frames = 0
+            self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
 
         def update(self, frame, truth=None):
             self.frames += 1
@@ -271,13 +272,14 @@ def study_breakdown(specs: str, robots: str, frames: int) -> list[dict]:
     from amber_loc.matching.bench import BENCH_SEEDS
     from amber_loc.matching.data import BENCH_NOISE, noisy_poses, simulate_corpus
     from amber_loc.matching.likelihood import CameraModel, LikelihoodMatcher
-    from amber_loc.matching.matcher import make_matcher
+    from amber_loc.matching.matcher import Matcher, make_matcher
     noise = BENCH_NOISE
     rows = []
     for n in [int(x) for x in robots.split(",")]:
         seqs = simulate_corpus([(n, 1.0, s + n) for s in BENCH_SEEDS], frames)
         for spec in specs.split(";"):
             name, kw = parse_tracker(spec)
+            m: Matcher
             if name == "likelihood":
                 planar, refine = kw.pop("planar", True), kw.pop("refine", 2)
                 m = LikelihoodMatcher(CameraModel(**kw), planar=planar, refine=refine)
@@ -304,8 +306,8 @@ def study_breakdown(specs: str, robots: str, frames: int) -> list[dict]:
     return rows
 
 
-LOOP_SETTINGS = {"labels": ("range_association", (True, False)),
-                 "starts": ("start_hypotheses", (6, 1))}
+LOOP_SETTINGS: dict[str, tuple[str, tuple[Any, ...]]] = {
+    "labels": ("range_association", (True, False)), "starts": ("start_hypotheses", (6, 1))}
 
 
 def study_loop_speed(robots: str, seconds: float, repeats: int,

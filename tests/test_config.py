@@ -53,6 +53,29 @@ def test_flags_and_optional_numbers_are_checked(kw, words):
                       robust=False).gate_sigma is None
 
 
+def test_checked_right_open_ranges_required_fields_and_huge_ints():
+    """``num(..., hi_open=True)`` excludes ``hi``; ``num(dataclasses.MISSING, ...)`` declares a
+    required field; an int too large for a float is out of range, not an OverflowError."""
+    import dataclasses
+
+    from amber_env.checked import Checked, num
+
+    @dataclasses.dataclass(frozen=True)
+    class Part(Checked):
+        count: int = num(dataclasses.MISSING, 0, 10, integer=True)
+        rate: float = num(0.5, 0.0, 1.0, hi_open=True)
+
+    assert Part(3).rate == 0.5 and Part(count=0, rate=0).rate == 0
+    with pytest.raises(TypeError, match="count"):
+        Part()
+    for kw, words in ((dict(count=1, rate=1.0), ["Part.rate=1.0", "allowed [0.0, 1.0)"]),
+                      (dict(count=10**400), ["Part.count=1000", "allowed [0, 10]"])):
+        with pytest.raises(ValueError) as err:
+            Part(**kw)
+        for w in words:
+            assert w in str(err.value), (w, str(err.value))
+
+
 def test_unknown_scenario_lists_the_known_ones():
     with pytest.raises(ValueError, match="cluttered_lab"):
         swarm_v0.parallel_env("no_such_scene")

@@ -166,6 +166,26 @@ def test_generator_config_rejects_bad_values(kw, words):
         assert w in str(err.value), (w, str(err.value))
 
 
+@pytest.mark.parametrize("cls, kw, words", [
+    (GeneratorConfig, dict(max_arena=5), ["GeneratorConfig.max_arena=5", "[10.0, 500.0]"]),
+    (GeneratorConfig, dict(single_robot_min_anchors=0),
+     ["GeneratorConfig.single_robot_min_anchors=0", "[1, 36]"]),
+    (GeneratorConfig, dict(robots=(1, 4), anchors=(0, 2)),  # cross-field
+     ["GeneratorConfig.anchors=(0, 2)", "robots=(1, 4)", "single_robot_min_anchors=3"]),
+    (GeneratorConfig, dict(dt=(0.01,)), ["GeneratorConfig.dt=(0.01,)", "[0.02, 0.5]"]),
+    (CorpusConfig, dict(frames=1), ["CorpusConfig.frames=1", "[2, 1000000]"]),  # num
+    (CorpusConfig, dict(seed=-1), ["CorpusConfig.seed=-1", "[0, "]),
+    (CorpusConfig, dict(float32=1), ["CorpusConfig.float32=1", "bool"]),  # flag
+    (CorpusConfig, dict(name="a/b"), ["CorpusConfig.name='a/b'", "without '/'"]),
+])
+def test_config_errors_name_field_value_and_rule(cls, kw, words):
+    with pytest.raises(ValueError) as err:
+        cls(**kw)
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert GeneratorConfig(p_fast=1, max_arena=10).p_fast == 1  # ints still pass for floats
+
+
 # ---- corpus -------------------------------------------------------------------------------------
 
 TINY = load_corpus_config("tiny")

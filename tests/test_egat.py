@@ -246,6 +246,21 @@ def test_config_validation():
         batch_graphs([])
 
 
+@pytest.mark.parametrize("kw, words", [
+    (dict(dropout=1.0), ["EGATConfig.dropout=1.0", "[0.0, 1.0)"]),  # num, right-open
+    (dict(heads=1.5), ["EGATConfig.heads=1.5", "integer"]),
+    (dict(max_yaw_correction=float("inf")), ["EGATConfig.max_yaw_correction=inf", "inf)"]),
+    (dict(var_min=5.0, var_max=1.0),  # cross-field
+     ["EGATConfig.var_min=5.0", "var_max=1.0", "var_min < var_max"]),
+])
+def test_config_errors_name_field_value_and_rule(kw, words):
+    with pytest.raises(ValueError) as err:
+        EGATConfig(**kw)
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert EGATConfig(dropout=0, var_max=20).var_max == 20  # ints still pass for floats
+
+
 def _view_problems(n=6, frames=3):
     """Every robot's own view (rows differ per view), priors off the truth, real bearings."""
     rng = np.random.default_rng(3)

@@ -319,8 +319,24 @@ def test_checkpoint_round_trip(tmp_path, toy):
 def test_bad_config_raises(field, value):
     with pytest.raises(ValueError, match=f"{field}.*allowed"):
         MatchingConfig(**{field: value})
-    with pytest.raises(TypeError):
+    with pytest.raises(ValueError, match="integer"):  # a TypeError before amber_env.checked
         MatchingConfig(window=3.0)
+
+
+@pytest.mark.parametrize("kw, words", [
+    (dict(dim=4), ["MatchingConfig.dim=4", "[8, 1024]"]),  # num
+    (dict(threshold=1.0), ["MatchingConfig.threshold=1.0", "[0.0, 1.0)"]),  # right-open
+    (dict(gate_sigmas=0.0), ["MatchingConfig.gate_sigmas=0.0", "None or (0.0, 100.0]"]),
+    (dict(geometric=1), ["MatchingConfig.geometric=1", "bool"]),  # flag
+    (dict(use_aux="yes"), ["MatchingConfig.use_aux='yes'", "bool"]),
+    (dict(dim=64, heads=6), ["MatchingConfig.heads=6", "divisor of dim=64"]),  # cross-field
+])
+def test_config_errors_name_field_value_and_rule(kw, words):
+    with pytest.raises(ValueError) as err:
+        MatchingConfig(**kw)
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert MatchingConfig(threshold=0, sinkhorn_tol=0, gate_deg=180).threshold == 0
 
 
 def test_method_names():

@@ -88,9 +88,10 @@ def test_merge_keeps_each_robot_once():
 
 
 @pytest.mark.parametrize("field,value", [("sigma", 0.0), ("margin", -1.0),
-                                         ("max_hypotheses", 0), ("spread", True)])
+                                         ("max_hypotheses", 0), ("spread", True),
+                                         ("planar", 1), ("planar", "yes")])
 def test_bad_settings_raise(field, value):
-    with pytest.raises(ValueError, match=f"RangeAssociation.{field}="):
+    with pytest.raises(ValueError, match=f"RangeAssociation.{field}={value!r}"):
         RangeAssociation(**{field: value})
     with pytest.raises(ValueError, match="range_association"):
         PGOOptions(range_association=1)

@@ -487,6 +487,24 @@ def test_bad_input_raises_value_error(make, words):
         assert w in str(err.value)
 
 
+@pytest.mark.parametrize("kw, words", [
+    (dict(tol=float("inf")), ["LMOptions.tol=inf", "[0.0, inf)"]),  # num
+    (dict(max_iterations=2.0), ["LMOptions.max_iterations=2.0", "integer"]),
+    (dict(covariance=1), ["LMOptions.covariance=1", "bool"]),  # flag
+    (dict(method="newton"), ["LMOptions.method='newton'", "'lm', 'gauss_newton'"]),
+    (dict(min_lambda=1.0), ["LMOptions.init_lambda=0.001", "min_lambda=1.0",  # cross-field
+                            "min_lambda <= init_lambda <= max_lambda"]),
+    (dict(covariance=False, joint_covariance=True),
+     ["LMOptions.joint_covariance=True", "covariance=False"]),
+])
+def test_lm_options_errors_name_field_value_and_rule(kw, words):
+    with pytest.raises(ValueError) as err:
+        LMOptions(**kw)
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert LMOptions(tol=0, init_lambda=1, max_lambda=1).init_lambda == 1  # ints pass
+
+
 @pytest.mark.parametrize("call,words", [
     (lambda x, f: solve_pgo(x[..., :3], f), ["x0", "(B, M, 4)"]),
     (lambda x, f: solve_pgo(x.clone().fill_(float("nan")), f), ["x0", "non-finite"]),

@@ -149,6 +149,27 @@ def test_config_validation(fields: dict[str, object]) -> None:
         RangeFilterConfig(**fields)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize(
+    "fields, words",
+    [
+        ({"window": 0}, ["RangeFilterConfig.window=0", "[1, inf]"]),  # num
+        ({"use_sensor_embeddings": 1}, ["RangeFilterConfig.use_sensor_embeddings=1", "bool"]),
+        ({"center": "median"}, ["RangeFilterConfig.center='median'", "'last', 'mean'"]),
+        ({"var_min": 10.0, "var_max": 1.0},  # cross-field
+         ["RangeFilterConfig.var_min=10.0", "var_max=1.0", "var_min < var_max"]),
+        ({"head_hidden": (32, 0)}, ["RangeFilterConfig.head_hidden=(32, 0)", "positive"]),
+        ({"conv_channels": ()}, ["RangeFilterConfig.conv_channels=()", "non-empty"]),
+    ],
+)
+def test_config_errors_name_field_value_and_rule(fields: dict[str, object],
+                                                 words: list[str]) -> None:
+    with pytest.raises(ValueError) as err:
+        RangeFilterConfig(**fields)  # type: ignore[arg-type]
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert RangeFilterConfig(scale=2, var_max=1).scale == 2  # ints still pass for floats
+
+
 def test_config_frozen_from_config_and_reset() -> None:
     cfg = RangeFilterConfig(window=W, num_sensor_ids=6, center="mean")
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -260,7 +260,7 @@ def _scene_dict():
     (lambda d: d["trajectory"].update(kind="zigzag"), ["kind", "zigzag", "lawnmower"]),
     (lambda d: d["trajectory"].update(speed=1.5), ["speed", "1.5"]),
     (lambda d: d["splits"]["test"].update(repeat=2), ["repeat", "test"]),
-    (lambda d: d["splits"]["test"].update(seed=2**31), ["seed", str(2**31)]),
+    (lambda d: d["splits"]["test"].update(seed=2**31), ["seed", str(2**31), "split 'test'"]),
     (lambda d: d["splits"]["test"].update(frames=0), ["frames", "0"]),
 ])
 def test_bad_scene_keys_and_values_raise_naming_them(edit, words):
@@ -270,6 +270,27 @@ def test_bad_scene_keys_and_values_raise_naming_them(edit, words):
         scene_from_dict(d, name="square")
     for w in words:
         assert w in str(err.value), (w, str(err.value))
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda: TrajectoryConfig(speed=0.0), ["TrajectoryConfig.speed=0.0", "(0.0, 1.0]"]),  # num
+    (lambda: TrajectoryConfig(lanes=2.0),  # type: ignore[arg-type]
+     ["TrajectoryConfig.lanes=2.0", "integer"]),
+    (lambda: TrajectoryConfig(fast=1), ["TrajectoryConfig.fast=1", "bool"]),  # type: ignore[arg-type]
+    (lambda: TrajectoryConfig(layout="grid"), ["TrajectoryConfig.layout='grid'", "'tiled'"]),
+    (lambda: SplitConfig("test", 2**31, 5), ["SplitConfig.seed=2147483648", "2147483647]"]),
+    (lambda: SplitConfig("test", 0, True), ["SplitConfig.frames=True", "integer"]),
+    (lambda: SplitConfig("", 0, 5), ["SplitConfig.name=''", "non-empty"]),
+    (lambda: SceneConfig("x", EnvConfig(), TrajectoryConfig(),  # cross-field
+                         (SplitConfig("a", 0, 5), SplitConfig("a", 1, 5))),
+     ["SceneConfig.splits", "['a']", "unique"]),
+])
+def test_config_errors_name_field_value_and_rule(make, words):
+    with pytest.raises(ValueError) as err:
+        make()
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert TrajectoryConfig(speed=1, margin=0).speed == 1  # ints still pass for floats
 
 
 def test_scene_file_without_test_split_is_rejected(tmp_path):

@@ -65,6 +65,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from amber_env.atomic import write_json
+from amber_env.checked import Checked, flag, num
 from amber_env.config import from_dict
 
 from .generator import GeneratorConfig, describe, random_scene, scene_rng, trajectory_seed
@@ -82,30 +83,22 @@ SHARD_DIR = "shards"
 
 
 @dataclass(frozen=True)
-class CorpusConfig:
+class CorpusConfig(Checked):
     """What to generate: ``scenes`` random scenes, ``trajectories_per_scene`` trajectories of
     ``frames`` frames each, from ``seed``; ``float32`` stores floats in single precision."""
 
     name: str = "pretrain"
-    seed: int = 0
-    scenes: int = 120
-    trajectories_per_scene: int = 2
-    frames: int = 420
-    float32: bool = True
+    seed: int = num(0, 0, 2**63 - 1, integer=True)
+    scenes: int = num(120, 1, 100000, integer=True)
+    trajectories_per_scene: int = num(2, 1, 1000, integer=True)
+    frames: int = num(420, 2, 10**6, integer=True)
+    float32: bool = flag(True)
     generator: GeneratorConfig = GeneratorConfig()
 
-    def __post_init__(self) -> None:
-        o = "CorpusConfig"
+    def _check(self) -> None:
         if not isinstance(self.name, str) or not self.name or "/" in self.name:
-            raise ValueError(f"{o}.name={self.name!r} must be a non-empty string without '/'")
-        for key, lo, hi in (("seed", 0, 2**63 - 1), ("scenes", 1, 100000),
-                            ("trajectories_per_scene", 1, 1000), ("frames", 2, 10**6)):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise ValueError(f"{o}.{key}={v!r} is out of range; allowed integers "
-                                 f"[{lo}, {hi}]")
-        if not isinstance(self.float32, bool):
-            raise ValueError(f"{o}.float32={self.float32!r} must be true or false")
+            raise ValueError(f"CorpusConfig.name={self.name!r} must be a non-empty string "
+                             "without '/'")
 
     @property
     def num_shards(self) -> int:

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from amber_env.checked import Checked, num
 from amber_env.config import (
     MAX_ANCHORS,
     MAX_ROBOTS,
@@ -104,63 +105,53 @@ def _pair(owner: str, name: str, value: Any, lo: int, hi: int) -> None:
                          f"{lo} <= lo <= hi <= {hi}")
 
 
-def _prob(owner: str, name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
-        raise ValueError(f"{owner}.{name}={value!r} is out of range; allowed [0, 1]")
-
-
 def _subset(owner: str, name: str, value: Any, allowed: tuple[Any, ...]) -> None:
     if not isinstance(value, tuple) or not value or any(v not in allowed for v in value):
         raise ValueError(f"{owner}.{name}={value!r} must be a non-empty list of "
                          f"{list(allowed)}")
 
 
+def _periods(owner: str, name: str, value: Any, lo: float, hi: float) -> None:
+    if not isinstance(value, tuple) or not value or any(
+            isinstance(d, bool) or not isinstance(d, (int, float)) or not lo <= d <= hi
+            for d in value):
+        raise ValueError(f"{owner}.{name}={value!r} must be a non-empty list of periods in "
+                         f"[{lo}, {hi}] s")
+
+
 @dataclass(frozen=True)
-class GeneratorConfig:
+class GeneratorConfig(Checked):
     """Bounds and probabilities of :func:`random_scene` (count pairs are inclusive)."""
 
     robots: tuple[int, int] = (1, 16)
     tags: tuple[int, int] = (1, 6)
     anchors: tuple[int, int] = (0, 36)
-    single_robot_min_anchors: int = 3
-    p_no_anchors: float = 0.35
-    p_aerial: float = 0.35
-    p_holonomic: float = 0.5
-    p_camera_off: float = 0.2
-    p_odometry_off: float = 0.1
-    p_weak_z: float = 0.15
-    p_fast: float = 0.25
+    single_robot_min_anchors: int = num(3, 1, MAX_ANCHORS, integer=True)
+    p_no_anchors: float = num(0.35, 0.0, 1.0)
+    p_aerial: float = num(0.35, 0.0, 1.0)
+    p_holonomic: float = num(0.5, 0.0, 1.0)
+    p_camera_off: float = num(0.2, 0.0, 1.0)
+    p_odometry_off: float = num(0.1, 0.0, 1.0)
+    p_weak_z: float = num(0.15, 0.0, 1.0)
+    p_fast: float = num(0.25, 0.0, 1.0)
     layouts: tuple[str, ...] = LAYOUT_FAMILIES
     kinds: tuple[str, ...] = KINDS
     dt: tuple[float, ...] = (0.1,)
-    max_arena: float = 150.0
+    max_arena: float = num(150.0, 10.0, 500.0)
 
-    def __post_init__(self) -> None:
+    def _check(self) -> None:
         o = "GeneratorConfig"
         _pair(o, "robots", self.robots, 1, MAX_ROBOTS)
         _pair(o, "tags", self.tags, 1, MAX_TAGS)
         _pair(o, "anchors", self.anchors, 0, MAX_ANCHORS)
         m = self.single_robot_min_anchors
-        if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= MAX_ANCHORS:
-            raise ValueError(f"{o}.single_robot_min_anchors={m!r} is out of range; allowed "
-                             f"integers [1, {MAX_ANCHORS}]")
         if self.robots[0] == 1 and self.anchors[1] < m:
-            raise ValueError(f"{o}: single-robot scenes need anchors >= "
-                             f"single_robot_min_anchors={m}, but anchors={self.anchors}")
-        for name in ("p_no_anchors", "p_aerial", "p_holonomic", "p_camera_off",
-                     "p_odometry_off", "p_weak_z", "p_fast"):
-            _prob(o, name, getattr(self, name))
+            raise ValueError(f"{o}.anchors={self.anchors!r} is not allowed with robots="
+                             f"{self.robots!r}: single-robot scenes need anchors[1] >= "
+                             f"single_robot_min_anchors={m}")
         _subset(o, "layouts", self.layouts, LAYOUT_FAMILIES)
         _subset(o, "kinds", self.kinds, KINDS)
-        if not isinstance(self.dt, tuple) or not self.dt or \
-                any(isinstance(d, bool) or not isinstance(d, (int, float)) or not 0.02 <= d <= 0.5
-                    for d in self.dt):
-            raise ValueError(f"{o}.dt={self.dt!r} must be a non-empty list of periods in "
-                             f"[0.02, 0.5] s")
-        if isinstance(self.max_arena, bool) or not isinstance(self.max_arena, (int, float)) \
-                or not 10.0 <= self.max_arena <= 500.0:
-            raise ValueError(f"{o}.max_arena={self.max_arena!r} is out of range; allowed "
-                             f"[10, 500]")
+        _periods(o, "dt", self.dt, 0.02, 0.5)
 
 
 # ---------------------------------------------------------------------------------------------

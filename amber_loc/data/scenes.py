@@ -43,13 +43,14 @@ import json
 import math
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
+from amber_env.checked import Checked, num
 from amber_env.config import EnvConfig, from_dict, load_config
 from amber_env.swarm import SwarmEnv, anchor_positions
 
@@ -73,25 +74,20 @@ _TRAJ_STREAM = 1
 
 
 @dataclass(frozen=True)
-class SplitConfig:
+class SplitConfig(Checked):
     """One recorded trajectory of a scene: its name, env seed and number of frames."""
 
     name: str
-    seed: int
-    frames: int
+    seed: int = num(MISSING, 0, MAX_SCENE_SEED - 1, integer=True)
+    frames: int = num(MISSING, 1, 10**7, integer=True)
 
-    def __post_init__(self) -> None:
+    def _check(self) -> None:
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"SplitConfig.name={self.name!r} must be a non-empty string")
-        for key, lo, hi in (("seed", 0, MAX_SCENE_SEED - 1), ("frames", 1, 10**7)):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise ValueError(f"SplitConfig.{key}={v!r} (split '{self.name}') is out of "
-                                 f"range; allowed integers [{lo}, {hi}]")
 
 
 @dataclass(frozen=True)
-class SceneConfig:
+class SceneConfig(Checked):
     """A scene: env config, trajectory spec and named splits (may be empty for generated
     pretraining scenes, whose seeds come from the corpus)."""
 
@@ -101,13 +97,14 @@ class SceneConfig:
     splits: tuple[SplitConfig, ...] = ()
     description: str = ""
 
-    def __post_init__(self) -> None:
+    def _check(self) -> None:
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"SceneConfig.name={self.name!r} must be a non-empty string")
         names = [s.name for s in self.splits]
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
-            raise ValueError(f"scene '{self.name}': duplicate split names {dup}")
+            raise ValueError(f"SceneConfig.splits of scene '{self.name}' repeat the names "
+                             f"{dup}; allowed: unique split names")
 
     def split(self, name: str) -> SplitConfig:
         for s in self.splits:
@@ -165,7 +162,11 @@ def scene_from_dict(data: Mapping[str, Any], name: str | None = None,
         if extra:
             raise ValueError(f"unknown key(s) {extra} in split '{split_name}' of scene "
                              f"'{scene_name}'; allowed: ['seed', 'frames']")
-        splits.append(SplitConfig(str(split_name), spec.get("seed", 0), spec.get("frames", 150)))
+        try:
+            splits.append(SplitConfig(str(split_name), spec.get("seed", 0),
+                                      spec.get("frames", 150)))
+        except ValueError as err:
+            raise ValueError(f"scene '{scene_name}', split '{split_name}': {err}") from err
     return SceneConfig(str(scene_name), env, traj, tuple(splits),
                        str(data.get("description", "")))
 

@@ -53,10 +53,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
+from amber_env.checked import Checked, choice, flag, num
 from amber_env.config import EnvConfig
 from amber_env.geometry import Boxes, points_in_boxes_margin, segments_hit_boxes, wrap_angle
 
@@ -71,26 +71,8 @@ _SMOOTH = ("circle", "spiral", "figure8")
 _CURVE_POINTS = 256
 
 
-def _check(owner: str, name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False,
-           integer: bool = False) -> None:
-    """Raise ``ValueError`` naming field, value and allowed range unless lo <= value <= hi."""
-    kind = int if integer else (int, float)
-    if isinstance(value, bool) or not isinstance(value, kind):
-        what = "an integer" if integer else "a number"
-        raise ValueError(f"{owner}.{name}={value!r} must be {what}")
-    bad = not math.isfinite(value) or value > hi or (value <= lo if lo_open else value < lo)
-    if bad:
-        raise ValueError(f"{owner}.{name}={value!r} is out of range; allowed "
-                         f"{'(' if lo_open else '['}{lo}, {hi}]")
-
-
-def _check_choice(owner: str, name: str, value: Any, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{owner}.{name}={value!r} is not allowed; choose one of {list(choices)}")
-
-
 @dataclass(frozen=True)
-class TrajectoryConfig:
+class TrajectoryConfig(Checked):
     """Reference path and controller gains (see the module docstring for the kinds).
 
     Units: ``speed`` is a fraction of ``robot.max_speed``; ``size`` a fraction of the region
@@ -98,42 +80,22 @@ class TrajectoryConfig:
     1/s; ``z_amplitude`` a fraction of half the altitude band (aerial robots only).
     """
 
-    kind: str = "circle"
-    fast: bool = False
-    speed: float = 0.5
-    size: float = 0.8
-    layout: str = "shared"
-    margin: float = 1.0
-    lanes: int = 4
-    min_leg: float = 2.0
-    z_amplitude: float = 0.5
-    z_period: float = 20.0
-    spiral_inner: float = 0.35
-    spiral_period: float = 30.0
-    gain: float = 2.0
-    yaw_gain: float = 3.0
-    repulsion_range: float = 0.5
-    repulsion_gain: float = 1.0
-
-    def __post_init__(self) -> None:
-        o = "TrajectoryConfig"
-        _check_choice(o, "kind", self.kind, KINDS)
-        _check_choice(o, "layout", self.layout, LAYOUTS)
-        if not isinstance(self.fast, bool):
-            raise ValueError(f"{o}.fast={self.fast!r} must be true or false")
-        _check(o, "speed", self.speed, 0.0, 1.0, lo_open=True)
-        _check(o, "size", self.size, 0.0, 1.0, lo_open=True)
-        _check(o, "margin", self.margin, 0.0, 50.0)
-        _check(o, "lanes", self.lanes, 1, 64, integer=True)
-        _check(o, "min_leg", self.min_leg, 0.0, 1000.0)
-        _check(o, "z_amplitude", self.z_amplitude, 0.0, 1.0)
-        _check(o, "z_period", self.z_period, 0.0, 1e4, lo_open=True)
-        _check(o, "spiral_inner", self.spiral_inner, 0.0, 1.0, lo_open=True)
-        _check(o, "spiral_period", self.spiral_period, 0.0, 1e4, lo_open=True)
-        _check(o, "gain", self.gain, 0.0, 9.0, lo_open=True)
-        _check(o, "yaw_gain", self.yaw_gain, 0.0, 20.0, lo_open=True)
-        _check(o, "repulsion_range", self.repulsion_range, 0.0, 10.0)
-        _check(o, "repulsion_gain", self.repulsion_gain, 0.0, 10.0)
+    kind: str = choice("circle", *KINDS)
+    fast: bool = flag(False)
+    speed: float = num(0.5, 0.0, 1.0, lo_open=True)
+    size: float = num(0.8, 0.0, 1.0, lo_open=True)
+    layout: str = choice("shared", *LAYOUTS)
+    margin: float = num(1.0, 0.0, 50.0)
+    lanes: int = num(4, 1, 64, integer=True)
+    min_leg: float = num(2.0, 0.0, 1000.0)
+    z_amplitude: float = num(0.5, 0.0, 1.0)
+    z_period: float = num(20.0, 0.0, 1e4, lo_open=True)
+    spiral_inner: float = num(0.35, 0.0, 1.0, lo_open=True)
+    spiral_period: float = num(30.0, 0.0, 1e4, lo_open=True)
+    gain: float = num(2.0, 0.0, 9.0, lo_open=True)
+    yaw_gain: float = num(3.0, 0.0, 20.0, lo_open=True)
+    repulsion_range: float = num(0.5, 0.0, 10.0)
+    repulsion_gain: float = num(1.0, 0.0, 10.0)
 
     @property
     def label(self) -> str:

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, flag, num
 from amber_env.measurements import MeasurementFrame
 from amber_loc.trackers.init import pair_ranges
 
@@ -52,13 +52,9 @@ class RangeAssociation(Checked):
     sigma: float = num(0.3, 0.0, 10.0, lo_open=True)
     spread: float = num(10.0, 0.0, lo_open=True, finite=True)
     margin: float = num(2.0, 0.0, finite=True)
-    planar: bool = True
+    planar: bool = flag(True)
     max_elevation_deg: float = num(2.0, 0.0, 90.0)
     max_hypotheses: int = num(2000, 1, 10_000_000, integer=True)
-
-    def _check(self) -> None:
-        if not isinstance(self.planar, bool):
-            raise TypeError(f"RangeAssociation.planar={self.planar!r} must be a bool")
 
     @property
     def gain(self) -> float:

@@ -86,6 +86,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from amber_env.checked import Checked, num
 from amber_loc.problem import EDGE_TYPES, NODE_TYPES
 
 __all__ = ["segment_softmax", "EdgePlan", "EdgeGATConv", "HeteroEGATLayer", "HeteroEGAT",
@@ -429,7 +430,7 @@ class HeteroEGATLayer(nn.Module):
 
 
 @dataclass(frozen=True)
-class EGATConfig:
+class EGATConfig(Checked):
     """Hyperparameters of :class:`HeteroEGAT` (defaults: the paper's appendix / authors' code).
 
     Attributes:
@@ -448,37 +449,22 @@ class EGATConfig:
             variance range.
     """
 
-    hidden: int = 64
-    heads: int = 3
-    layers: int = 4
-    head_hidden: int = 32
-    negative_slope: float = 0.2
-    dropout: float = 0.0
-    var_min: float = 1e-4
-    var_max: float = 10.0
-    correction_init_scale: float = 0.01
-    max_position_correction: float = 3.0
-    max_yaw_correction: float = 0.6
+    hidden: int = num(64, 1, integer=True)
+    heads: int = num(3, 1, integer=True)
+    layers: int = num(4, 1, integer=True)
+    head_hidden: int = num(32, 1, integer=True)
+    negative_slope: float = num(0.2, 0.0)
+    dropout: float = num(0.0, 0.0, 1.0, hi_open=True)
+    var_min: float = num(1e-4, 0.0, lo_open=True, finite=True)
+    var_max: float = num(10.0, 0.0, lo_open=True, finite=True)
+    correction_init_scale: float = num(0.01, 0.0, 1.0)
+    max_position_correction: float = num(3.0, 0.0, lo_open=True, finite=True)
+    max_yaw_correction: float = num(0.6, 0.0, lo_open=True, finite=True)
 
-    def __post_init__(self) -> None:
-        for name in ("hidden", "heads", "layers", "head_hidden"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"EGATConfig.{name}={v!r} must be a positive integer")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"EGATConfig.dropout={self.dropout} must be in [0, 1)")
-        if not self.negative_slope >= 0.0:
-            raise ValueError(f"EGATConfig.negative_slope={self.negative_slope} must be >= 0")
-        if not 0.0 < self.var_min < self.var_max or not math.isfinite(self.var_max):
-            raise ValueError(f"EGATConfig needs 0 < var_min < var_max < inf; got "
-                             f"var_min={self.var_min}, var_max={self.var_max}")
-        if not 0.0 <= self.correction_init_scale <= 1.0:
-            raise ValueError(f"EGATConfig.correction_init_scale={self.correction_init_scale} "
-                             "must be in [0, 1]")
-        for name in ("max_position_correction", "max_yaw_correction"):
-            v = getattr(self, name)
-            if not 0.0 < v < math.inf:
-                raise ValueError(f"EGATConfig.{name}={v!r} must be finite and > 0")
+    def _check(self) -> None:
+        if not self.var_min < self.var_max:
+            raise ValueError(f"EGATConfig.var_min={self.var_min!r} is not allowed with "
+                             f"var_max={self.var_max!r}; allowed var_min < var_max")
 
 
 def _head(hidden: int, head_hidden: int, out: int, slope: float) -> nn.Sequential:

@@ -25,6 +25,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from amber_env.checked import Checked, choice, flag, num
+
 from .sinkhorn import NEG, log_optimal_transport, mutual_matches
 
 __all__ = ["MatchingConfig", "MatchInput", "MatchingNetwork", "match_targets", "match_loss",
@@ -36,12 +38,8 @@ CHECKPOINT_VERSION = 1
 AUX_DIM = 2
 
 
-def _bad(field: str, value: Any, allowed: str) -> ValueError:
-    return ValueError(f"MatchingConfig.{field}={value!r} is not allowed; allowed: {allowed}")
-
-
 @dataclass(frozen=True)
-class MatchingConfig:
+class MatchingConfig(Checked):
     """Hyper-parameters of :class:`MatchingNetwork` (validated; ValueError names the field).
 
     Attributes:
@@ -67,51 +65,24 @@ class MatchingConfig:
             prior's angular uncertainty (aux), within ``gate_deg`` (None: off).
     """
 
-    dim: int = 32
-    heads: int = 4
-    blocks: int = 2
-    window: int = 3
-    strategy: str = "compact"
-    sinkhorn_iters: int = 100
-    sinkhorn_tol: float = 1e-3
-    threshold: float = 0.2
-    use_aux: bool = True
+    dim: int = num(32, 8, 1024, integer=True)
+    heads: int = num(4, 1, integer=True)
+    blocks: int = num(2, 1, 16, integer=True)
+    window: int = num(3, min(WINDOWS), max(WINDOWS), integer=True)
+    strategy: str = choice("compact", *STRATEGIES)
+    sinkhorn_iters: int = num(100, 0, 10_000, integer=True)
+    sinkhorn_tol: float = num(1e-3, 0.0, 1.0, hi_open=True)
+    threshold: float = num(0.2, 0.0, 1.0, hi_open=True)
+    use_aux: bool = flag(True)
     dustbin_init: float = 1.0
-    gate_deg: float | None = 35.0
-    gate_sigmas: float | None = None
-    geometric: bool = True
+    gate_deg: float | None = num(35.0, 0.0, 180.0, lo_open=True, optional=True)
+    gate_sigmas: float | None = num(None, 0.0, 100.0, lo_open=True, optional=True)
+    geometric: bool = flag(True)
 
-    def __post_init__(self) -> None:
-        for f in ("dim", "heads", "blocks", "sinkhorn_iters", "window"):
-            v = getattr(self, f)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"MatchingConfig.{f}={v!r} must be an int")
-        if not 8 <= self.dim <= 1024:
-            raise _bad("dim", self.dim, "8 .. 1024")
-        if self.heads < 1 or self.dim % self.heads:
-            raise _bad("heads", self.heads, f"a divisor of dim={self.dim}")
-        if not 1 <= self.blocks <= 16:
-            raise _bad("blocks", self.blocks, "1 .. 16")
-        if self.window not in WINDOWS:
-            raise _bad("window", self.window, str(list(WINDOWS)))
-        if self.strategy not in STRATEGIES:
-            raise _bad("strategy", self.strategy, str(list(STRATEGIES)))
-        if not 0 <= self.sinkhorn_iters <= 10_000:
-            raise _bad("sinkhorn_iters", self.sinkhorn_iters, "0 .. 10000")
-        if not isinstance(self.sinkhorn_tol, (int, float)) or not 0.0 <= self.sinkhorn_tol < 1.0:
-            raise _bad("sinkhorn_tol", self.sinkhorn_tol, "[0, 1)")
-        if not isinstance(self.threshold, (int, float)) or not 0.0 <= self.threshold < 1.0:
-            raise _bad("threshold", self.threshold, "[0, 1)")
-        if self.gate_deg is not None and (not isinstance(self.gate_deg, (int, float))
-                                          or not 0.0 < self.gate_deg <= 180.0):
-            raise _bad("gate_deg", self.gate_deg, "None or (0, 180]")
-        if self.gate_sigmas is not None and (not isinstance(self.gate_sigmas, (int, float))
-                                             or not 0.0 < self.gate_sigmas <= 100.0):
-            raise _bad("gate_sigmas", self.gate_sigmas, "None or (0, 100]")
-        if not isinstance(self.geometric, bool):
-            raise TypeError(f"MatchingConfig.geometric={self.geometric!r} must be a bool")
-        if not isinstance(self.use_aux, bool):
-            raise TypeError(f"MatchingConfig.use_aux={self.use_aux!r} must be a bool")
+    def _check(self) -> None:
+        if self.dim % self.heads:
+            raise ValueError(f"MatchingConfig.heads={self.heads!r} is not allowed; allowed: a "
+                             f"divisor of dim={self.dim}")
 
     def replace(self, **changes: Any) -> MatchingConfig:
         return MatchingConfig(**{**asdict(self), **changes})

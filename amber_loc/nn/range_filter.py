@@ -46,6 +46,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from amber_env.checked import Checked, choice, flag, num
+
 __all__ = ["RangeFilter", "RangeFilterConfig", "FilterState", "range_nll", "DEFAULT_LAMBDA_D"]
 
 DEFAULT_LAMBDA_D = 0.04
@@ -53,7 +55,7 @@ DEFAULT_LAMBDA_D = 0.04
 
 
 @dataclass(frozen=True)
-class RangeFilterConfig:
+class RangeFilterConfig(Checked):
     """Hyperparameters of :class:`RangeFilter` (defaults: paper / authors' code where given).
 
     Attributes:
@@ -77,56 +79,34 @@ class RangeFilterConfig:
         embedding_init_std: std of the normal initialisation of the embedding table.
     """
 
-    window: int = 50
-    scale: float = 1.0
+    window: int = num(50, 1, integer=True)
+    scale: float = num(1.0, 0.0, lo_open=True, finite=True)
     conv_channels: tuple[int, ...] = (32, 64, 64, 64)
-    hidden: int = 64
-    layers: int = 3
+    hidden: int = num(64, 1, integer=True)
+    layers: int = num(3, 1, integer=True)
     head_hidden: tuple[int, ...] = (32, 16)
-    num_sensor_ids: int = 256
-    use_sensor_embeddings: bool = False
-    var_min: float = 1e-4
-    var_max: float = 10.0
-    input_clip: float = 5.0
-    median_frames: int = 5
-    center: Literal["last", "mean"] = "last"
-    embedding_init_std: float = 0.1
+    num_sensor_ids: int = num(256, 1, integer=True)
+    use_sensor_embeddings: bool = flag(False)
+    var_min: float = num(1e-4, 0.0, lo_open=True, finite=True)
+    var_max: float = num(10.0, 0.0, lo_open=True, finite=True)
+    input_clip: float = num(5.0, 0.0, lo_open=True, finite=True)
+    median_frames: int = num(5, 1, integer=True)
+    center: Literal["last", "mean"] = choice("last", "last", "mean")
+    embedding_init_std: float = num(0.1, 0.0)
 
-    def __post_init__(self) -> None:
-        def positive_int(name: str, value: Any) -> None:
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"RangeFilterConfig.{name} must be a positive int, got {value!r}")
-
-        for name in ("window", "hidden", "layers", "num_sensor_ids", "median_frames"):
-            positive_int(name, getattr(self, name))
+    def _check(self) -> None:
         for name in ("conv_channels", "head_hidden"):
             widths = getattr(self, name)
-            if not isinstance(widths, tuple):
-                raise ValueError(f"RangeFilterConfig.{name} must be a tuple, got {widths!r}")
-            for w in widths:
-                positive_int(name, w)
+            if not isinstance(widths, tuple) or not all(
+                    isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths):
+                raise ValueError(f"RangeFilterConfig.{name}={widths!r} is not allowed; allowed "
+                                 "a tuple of positive integers")
         if not self.conv_channels:
-            raise ValueError("RangeFilterConfig.conv_channels must not be empty")
-        for name in ("scale", "input_clip"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and 0 < v < float("inf")):
-                raise ValueError(f"RangeFilterConfig.{name} must be finite and > 0, got {v!r}")
-        if not (0 < self.var_min < self.var_max < float("inf")):
-            raise ValueError(
-                f"RangeFilterConfig needs 0 < var_min < var_max < inf, got "
-                f"var_min={self.var_min!r}, var_max={self.var_max!r}"
-            )
-        if self.center not in ("last", "mean"):
-            raise ValueError(
-                f"RangeFilterConfig.center must be 'last' or 'mean', got {self.center!r}"
-            )
-        if not isinstance(self.use_sensor_embeddings, bool):
-            raise ValueError("RangeFilterConfig.use_sensor_embeddings must be a bool")
-        if not self.embedding_init_std >= 0:
-            raise ValueError(
-                "RangeFilterConfig.embedding_init_std must be >= 0, "
-                f"got {self.embedding_init_std!r}"
-            )
+            raise ValueError(f"RangeFilterConfig.conv_channels={self.conv_channels!r} is not "
+                             "allowed; allowed a non-empty tuple")
+        if not self.var_min < self.var_max:
+            raise ValueError(f"RangeFilterConfig.var_min={self.var_min!r} is not allowed with "
+                             f"var_max={self.var_max!r}; allowed var_min < var_max")
 
 
 IN_CHANNELS = 4

@@ -69,6 +69,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from amber_env.checked import Checked, choice, flag, num
+
 from ._checks import check_finite, check_float, check_shape, check_tensor
 from .factors import Factor
 from .geometry import wrap_angle
@@ -80,7 +82,7 @@ Method = Literal["lm", "gauss_newton"]
 
 
 @dataclass(frozen=True)
-class LMOptions:
+class LMOptions(Checked):
     """Solver options (validated; every bad value raises ``ValueError``).
 
     ``method``: ``"lm"`` (Levenberg-Marquardt) or ``"gauss_newton"`` (lambda = 0, every finite
@@ -88,40 +90,26 @@ class LMOptions:
     inverse); ``joint_covariance``: return the whole inverse too (``PGOResult.joint_covariance``).
     """
 
-    max_iterations: int = 10
-    tol: float = 1e-8
-    step_tol: float = 1e-10
-    grad_tol: float = 1e-10
-    init_lambda: float = 1e-3
-    min_lambda: float = 1e-12
-    max_lambda: float = 1e12
-    min_diagonal: float = 1e-6
-    method: Method = "lm"
-    covariance: bool = True
-    joint_covariance: bool = False
+    max_iterations: int = num(10, 0, integer=True)
+    tol: float = num(1e-8, 0.0, finite=True)
+    step_tol: float = num(1e-10, 0.0, finite=True)
+    grad_tol: float = num(1e-10, 0.0, finite=True)
+    init_lambda: float = num(1e-3, 0.0, lo_open=True, finite=True)
+    min_lambda: float = num(1e-12, 0.0, lo_open=True, finite=True)
+    max_lambda: float = num(1e12, 0.0, lo_open=True, finite=True)
+    min_diagonal: float = num(1e-6, 0.0, lo_open=True, finite=True)
+    method: Method = choice("lm", "lm", "gauss_newton")
+    covariance: bool = flag(True)
+    joint_covariance: bool = flag(False)
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.max_iterations, int) or isinstance(self.max_iterations, bool) \
-                or self.max_iterations < 0:
-            raise ValueError(f"max_iterations must be an int >= 0; got {self.max_iterations!r}")
-        for name in ("tol", "step_tol", "grad_tol"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
-                raise ValueError(f"{name} must be a finite float >= 0; got {v!r}")
-        for name in ("init_lambda", "min_lambda", "max_lambda", "min_diagonal"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not 0 < v < float("inf"):
-                raise ValueError(f"{name} must be a finite float > 0; got {v!r}")
+    def _check(self) -> None:
         if not self.min_lambda <= self.init_lambda <= self.max_lambda:
-            raise ValueError(f"need min_lambda <= init_lambda <= max_lambda; got "
-                             f"{self.min_lambda}, {self.init_lambda}, {self.max_lambda}")
-        if self.method not in ("lm", "gauss_newton"):
-            raise ValueError(f"method is {self.method!r}; expected 'lm' or 'gauss_newton'")
-        for name in ("covariance", "joint_covariance"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be a bool; got {getattr(self, name)!r}")
+            raise ValueError(f"LMOptions.init_lambda={self.init_lambda!r} is not allowed with "
+                             f"min_lambda={self.min_lambda!r}, max_lambda={self.max_lambda!r}; "
+                             "allowed min_lambda <= init_lambda <= max_lambda")
         if self.joint_covariance and not self.covariance:
-            raise ValueError("joint_covariance=True needs covariance=True")
+            raise ValueError("LMOptions.joint_covariance=True is not allowed with "
+                             "covariance=False; allowed only with covariance=True")
 
 
 @dataclass(frozen=True)
