@@ -20,6 +20,18 @@ see them unless the tracker is the oracle.
 ``infos[agent]["loc_error_m"]``: RMS position error (m, x-y-z) of the agent's view over the
 robots it estimates (its own entry excluded in robot-frame views), ``nan`` when it estimates none.
 
+Loop options (``loop_options=True``, the default): in an anchor-free env (no
+``anchors``: the trackers run every robot's own, robot-frame view) a named tracker listed in
+:data:`LOOP_OPTIONS` gets those options unless the call sets them (:func:`loop_options_for`).
+They are in-loop settings measured in closed loop (README, "Localization in the loop",
+sessions 22-25): ``anyamber`` leaves unjudged a motion-heading fit whose track misfits the
+odometry by more than 0.25 (``heading_fit_misfit``) and asks three agreeing proposals of a
+bearing re-vote (``revote_frames``). In the anchor-free lab they raised the shipped
+AnyAmber-trained policy's success from 0.628 to 0.696 over 500 seeds; in the anchored lab
+they gained nothing (80 paired episodes of two policies: 10 gained, 13 lost), and passively
+(``amber eval``'s scenes, where the tracker's own defaults stay) they are a wash.
+``loop_options=False`` gives the tracker's own defaults everywhere.
+
 Range bias (``range_bias="calibrate"``, the default): a named ``ekf``, ``pgo`` or ``anyamber``
 tracker gets the global UWB range offset as its ``bias`` option, calibrated once by
 :func:`calibrate_range_bias`: the median of measured minus true line-of-sight range over four short
@@ -62,11 +74,14 @@ from .trackers.oracle import truth_in_views, truth_views
 
 __all__ = ["LocalizationWrapper", "NoisyOracleTracker", "get_tracker", "TRACKERS",
            "BIASED_TRACKERS", "COV_CLIP", "cov_feature_count", "truth_in_views",
-           "calibrate_range_bias", "with_range_bias"]
+           "calibrate_range_bias", "with_range_bias", "LOOP_OPTIONS", "loop_options_for"]
 
 COV_CLIP = 10.0  # m: covariance features are clipped here (an unknown entry is 100 m)
 TRUTH_TRACKERS = ("oracle", "noisy-oracle")
 BIASED_TRACKERS = ("ekf", "pgo", "anyamber")  # trackers with a ``bias`` option (range offset)
+LOOP_OPTIONS: dict[str, dict[str, Any]] = {  # in-loop defaults in anchor-free envs (docstring)
+    "anyamber": {"heading_fit_misfit": 0.25, "revote_frames": 3},
+}
 CALIBRATION_SEED = 987_654  # the calibration run's env seed (no evaluation seed is near it)
 CALIBRATION_STEPS = 50
 CALIBRATION_RUNS = 4
@@ -119,6 +134,14 @@ def _with_bias(name: str, kwargs: dict[str, Any], range_bias: Any, env: Any) -> 
             return kwargs  # nothing to calibrate for
         range_bias = calibrate_range_bias(env.unwrapped.cfg)
     return with_range_bias(name, kwargs, range_bias)
+
+
+def loop_options_for(name: str, env: Any) -> dict[str, Any]:
+    """The in-loop defaults of tracker ``name`` in ``env``: :data:`LOOP_OPTIONS` ``[name]`` when
+    the env has no anchors (robot-frame views, where they were measured), else none."""
+    if name not in LOOP_OPTIONS or env.unwrapped.cfg.anchors.count > 0:
+        return {}
+    return dict(LOOP_OPTIONS[name])
 
 
 def cov_feature_count(k: int) -> int:
@@ -251,17 +274,24 @@ class LocalizationWrapper(BaseParallelWrapper):
         range_bias: ``"calibrate"`` (default), a number (m) or ``None``: the range offset given
             to a named ``ekf`` / ``pgo`` / ``anyamber`` tracker as its ``bias`` (see the module
             docstring); the value used is :attr:`range_bias` (``None`` when none applies).
+        loop_options: give a named tracker its in-loop defaults in an anchor-free env
+            (:func:`loop_options_for`, the module docstring); ``tracker_kwargs`` win.
         **tracker_kwargs: options of the named tracker.
     """
 
     def __init__(self, env: Any, tracker: str | Any = "pgo", covariance_features: bool = False,
                  seed: int | None = None, finetune_every: int = 0, buffer_size: int = 64,
-                 range_bias: float | str | None = "calibrate", **tracker_kwargs: Any) -> None:
+                 range_bias: float | str | None = "calibrate", loop_options: bool = True,
+                 **tracker_kwargs: Any) -> None:
         super().__init__(env)
         _check_range_bias(range_bias)
+        if not isinstance(loop_options, bool):
+            raise TypeError(f"loop_options={loop_options!r} must be True or False")
         self.range_bias: float | None = None
         if isinstance(tracker, str):
             self.tracker_name = tracker
+            if loop_options:
+                tracker_kwargs = {**loop_options_for(tracker, env), **tracker_kwargs}
             tracker_kwargs = _with_bias(tracker, tracker_kwargs, range_bias, env)
             self.range_bias = tracker_kwargs.get("bias")
             self.tracker = get_tracker(tracker, **tracker_kwargs)

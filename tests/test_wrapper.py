@@ -239,3 +239,19 @@ def test_range_bias_reaches_the_named_trackers_and_lowers_the_error():
     for bad in ("auto", float("nan"), True):
         with pytest.raises(ValueError, match="range_bias"):
             LocalizationWrapper(env, "pgo", range_bias=bad)
+
+
+def test_loop_options_reach_a_named_tracker_in_anchor_free_envs_unless_set_or_off():
+    env = swarm_v0.parallel_env("cluttered_lab", num_robots=2)
+    opt = LocalizationWrapper(env, "anyamber", range_bias=None).tracker.opt
+    assert (opt.heading_fit_misfit, opt.revote_frames) == (0.25, 3)
+    opt = LocalizationWrapper(env, "anyamber", range_bias=None, revote_frames=4).tracker.opt
+    assert (opt.heading_fit_misfit, opt.revote_frames) == (0.25, 4)
+    opt = LocalizationWrapper(env, "anyamber", range_bias=None, loop_options=False).tracker.opt
+    assert (opt.heading_fit_misfit, opt.revote_frames) == (None, 2)
+    assert LocalizationWrapper(env, "pgo", range_bias=None).tracker.opt.heading_fit_misfit is None
+    anchored = swarm_v0.parallel_env("anchored_lab", num_robots=2)
+    opt = LocalizationWrapper(anchored, "anyamber", range_bias=None).tracker.opt
+    assert (opt.heading_fit_misfit, opt.revote_frames) == (None, 2)
+    with pytest.raises(TypeError, match="loop_options='yes'"):
+        LocalizationWrapper(env, "pgo", loop_options="yes")

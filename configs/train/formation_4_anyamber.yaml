@@ -7,7 +7,7 @@ env: {max_steps: 200}
 robots: [4]
 slots: 16
 tracker: anyamber
-tracker_kwargs: {range_mode: filtered}  # as trained in session 2 (the default is raw since session 4)
+tracker_kwargs: {range_mode: filtered, loop_options: false}  # as trained in session 2 (the default is raw since session 4; the wrapper's loop options since session 25)
 covariance_features: false
 seed: 0
 init_policy: agents/checkpoints/formation_oracle.zip

@@ -10,6 +10,7 @@ scenario: cluttered_lab
 robots: [4]
 slots: 16
 tracker: anyamber
+tracker_kwargs: {loop_options: false}  # as trained in session 19 (the wrapper's loop options came in session 25)
 seed: 0
 init_policy: agents/checkpoints/formation_oracle.zip
 total_timesteps: 0

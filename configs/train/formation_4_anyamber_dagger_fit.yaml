@@ -1,8 +1,9 @@
 # As formation_4_anyamber_dagger.yaml, with the two in-loop AnyAmber options of README session 22
-# (off by default in the tracker) in the student's and the teacher's loop: motion-heading fits
-# whose track misfits the odometry by more than 0.25 are left unjudged, and a bearing re-vote
-# needs three agreeing proposals. Evaluate it with the same tracker spec:
-# --trackers anyamber:heading_fit_misfit=0.25:revote_frames=3.
+# in the student's and the teacher's loop (since session 25 the wrapper's default loop options
+# for anyamber; set here explicitly): motion-heading fits whose track misfits the odometry by
+# more than 0.25 are left unjudged, and a bearing re-vote needs three agreeing proposals.
+# Evaluate it with --trackers anyamber (or the explicit
+# anyamber:heading_fit_misfit=0.25:revote_frames=3).
 name: formation_4_anyamber_dagger_fit
 scenario: cluttered_lab
 robots: [4]

@@ -14,7 +14,7 @@ env: {max_steps: 200}
 robots: [4]
 slots: 16
 tracker: anyamber
-tracker_kwargs: {range_mode: raw}
+tracker_kwargs: {range_mode: raw, loop_options: false}  # as trained (the wrapper's loop options came in session 25)
 covariance_features: false
 seed: 0
 init_policy: agents/checkpoints/formation_oracle.zip
