@@ -8,7 +8,10 @@ success flag at the last step), return (mean over robots of the summed rewards),
 ``infos[agent]["loc_error_m"]``). Reported: the success rate with a Wilson 95 % interval, and the
 means of the others with normal 95 % intervals (``mean +- 1.96 s / sqrt(n)``), and each
 episode's success in seed order (``episode_success``: the same seeds for every tracker and
-policy, so two runs compare episode by episode).
+policy, so two runs compare episode by episode). ``tracker_options``: the options the tracker
+was built with (:attr:`~amber_loc.wrappers.LocalizationWrapper.tracker_options`: the spec's,
+the wrapper's loop options and the calibrated ``bias``), so a row keeps its meaning when a
+default changes.
 
 Episodes run in the scenario's own length (``max_steps`` of the scenario file, 400 steps for
 ``cluttered_lab``) unless ``max_steps`` is given, with the training config's other env overrides
@@ -211,9 +214,10 @@ def _make_tracker_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robo
 
 
 def _summarize(runner: PolicyRunner | ScriptedRunner, spec: str, robots: int,
-               rows: list[dict[str, float]]) -> dict[str, Any]:
+               rows: list[dict[str, float]], options: dict[str, Any]) -> dict[str, Any]:
     s = np.array([r["success"] for r in rows])
-    out: dict[str, Any] = {"policy": runner.path.stem, "tracker": spec, "robots": robots,
+    out: dict[str, Any] = {"policy": runner.path.stem, "tracker": spec,
+                           "tracker_options": dict(options), "robots": robots,
                            "episodes": len(rows), "success_rate": float(s.mean()),
                            "success_ci95": list(wilson_interval(int(s.sum()), len(rows))),
                            "episode_success": [int(x) for x in s]}
@@ -230,7 +234,8 @@ def validate(runner: PolicyRunner, scenario: str, robots: int, tracker: str,
     :func:`evaluate` (``success_rate``, ``return``, ...)."""
     wrapped = _make_tracker_env(runner, scenario, robots, tracker, dict(tracker_kwargs), seed,
                                 None)
-    return _summarize(runner, tracker, robots, _rows(runner, wrapped, _seeds(seed, episodes)))
+    return _summarize(runner, tracker, robots, _rows(runner, wrapped, _seeds(seed, episodes)),
+                      wrapped.tracker_options)
 
 
 def _seeds(seed: int, episodes: int) -> list[int]:
@@ -242,25 +247,35 @@ def _rows(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper,
     return [run_episode(runner, wrapped, s) for s in seeds]
 
 
-def _episodes(policy: str | Path, make: tuple, seeds: list[int]) -> list[dict[str, float]]:
+def _episodes(policy: str | Path, make: tuple, seeds: list[int]
+              ) -> tuple[list[dict[str, float]], dict[str, Any]]:
     """A worker of :func:`evaluate`: the episodes ``seeds`` on an env built from ``make``
-    (:func:`_make_env`'s arguments after the runner) as the serial run builds it."""
+    (:func:`_make_env`'s arguments after the runner) as the serial run builds it, and the
+    env's tracker options."""
     import torch
     torch.set_num_threads(1)
-    runner = load_policy(policy)
-    return _rows(runner, _make_env(runner, *make), seeds)
+    return _serial_rows(load_policy(policy), make, seeds)
 
 
 def _parallel_rows(pool: Any, workers: int, policy: str | Path, make: tuple,
-                   seeds: list[int]) -> list[dict[str, float]]:
+                   seeds: list[int]) -> tuple[list[dict[str, float]], dict[str, Any]]:
     """:func:`_episodes` with ``seeds`` dealt round-robin to ``workers`` processes of
-    ``pool``; the rows in seed order."""
+    ``pool``; the rows in seed order and the tracker options (the same in every worker)."""
     parts = [seeds[w::workers] for w in range(workers) if seeds[w::workers]]
     futures = [pool.submit(_episodes, policy, make, p) for p in parts]
     by_seed: dict[int, dict[str, float]] = {}
+    options: dict[str, Any] = {}
     for part, fut in zip(parts, futures, strict=True):
-        by_seed.update(zip(part, fut.result(), strict=True))
-    return [by_seed[s] for s in seeds]
+        rows, options = fut.result()
+        by_seed.update(zip(part, rows, strict=True))
+    return [by_seed[s] for s in seeds], options
+
+
+def _serial_rows(runner: PolicyRunner | ScriptedRunner, make: tuple, seeds: list[int]
+                 ) -> tuple[list[dict[str, float]], dict[str, Any]]:
+    """The episodes ``seeds`` in this process, and the env's tracker options."""
+    wrapped = _make_env(runner, *make)
+    return _rows(runner, wrapped, seeds), wrapped.tracker_options
 
 
 def _pool(workers: int) -> Any:
@@ -314,9 +329,9 @@ def _evaluate_all(policy: str | Path, runner: PolicyRunner | ScriptedRunner, tra
             t0 = time.perf_counter()
             make = (scenario, n, spec, seed, max_steps, env)
             seeds = _seeds(seed, episodes)
-            rows = (_rows(runner, _make_env(runner, *make), seeds) if pool is None
-                    else _parallel_rows(pool, workers, policy, make, seeds))
-            res = _summarize(runner, spec, n, rows)
+            rows, options = _serial_rows(runner, make, seeds) if pool is None \
+                else _parallel_rows(pool, workers, policy, make, seeds)
+            res = _summarize(runner, spec, n, rows, options)
             res["wall_s"] = time.perf_counter() - t0
             results.append(res)
             if progress:

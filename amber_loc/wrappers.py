@@ -275,7 +275,9 @@ class LocalizationWrapper(BaseParallelWrapper):
             to a named ``ekf`` / ``pgo`` / ``anyamber`` tracker as its ``bias`` (see the module
             docstring); the value used is :attr:`range_bias` (``None`` when none applies).
         loop_options: give a named tracker its in-loop defaults in an anchor-free env
-            (:func:`loop_options_for`, the module docstring); ``tracker_kwargs`` win.
+            (:func:`loop_options_for`, the module docstring); ``tracker_kwargs`` win. The
+            options the named tracker got (loop options and ``bias`` included) are
+            :attr:`tracker_options` (``{}`` for a tracker object).
         **tracker_kwargs: options of the named tracker.
     """
 
@@ -295,6 +297,7 @@ class LocalizationWrapper(BaseParallelWrapper):
             tracker_kwargs = _with_bias(tracker, tracker_kwargs, range_bias, env)
             self.range_bias = tracker_kwargs.get("bias")
             self.tracker = get_tracker(tracker, **tracker_kwargs)
+            self.tracker_options: dict[str, Any] = dict(tracker_kwargs)
         else:
             if tracker_kwargs:
                 raise ValueError("tracker_kwargs need a tracker name, not an object")
@@ -303,6 +306,7 @@ class LocalizationWrapper(BaseParallelWrapper):
                                 "object with reset() and update(frame, truth)")
             self.tracker_name = str(getattr(tracker, "name", type(tracker).__name__))
             self.tracker = tracker
+            self.tracker_options = {}
         if not isinstance(finetune_every, int) or finetune_every < 0:
             raise ValueError(f"finetune_every={finetune_every!r} must be an int >= 0")
         if not isinstance(buffer_size, int) or buffer_size < 1:

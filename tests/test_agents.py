@@ -195,8 +195,8 @@ def test_save_load_round_trip_and_evaluate(tmp_path):
                    max_steps=15)
     rows = res["results"]
     assert len(rows) == 4
-    keys = {"policy", "tracker", "robots", "episodes", "success_rate", "success_ci95",
-            "return", "collisions", "rmse_m"}
+    keys = {"policy", "tracker", "tracker_options", "robots", "episodes", "success_rate",
+            "success_ci95", "return", "collisions", "rmse_m"}
     assert all(keys <= set(r) for r in rows)
     assert all(len(r["episode_success"]) == 2 and set(r["episode_success"]) <= {0, 1}
                and np.mean(r["episode_success"]) == r["success_rate"] for r in rows)
@@ -260,6 +260,9 @@ def test_evaluate_with_workers_gives_the_serial_results():
         a.pop("wall_s"), b.pop("wall_s")
         assert a == b
     assert serial["results"][0]["rmse_m"] > 0  # a tracker that errs: the check can fail
+    pgo, noisy = parallel["results"]  # the options each tracker got, from the workers too
+    assert set(pgo["tracker_options"]) == {"bias"} and 0.1 < pgo["tracker_options"]["bias"] < 0.2
+    assert noisy["tracker_options"] == {}
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="workers"):
             evaluate("scripted", ["pgo"], workers=bad, **kw)

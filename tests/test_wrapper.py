@@ -243,8 +243,10 @@ def test_range_bias_reaches_the_named_trackers_and_lowers_the_error():
 
 def test_loop_options_reach_a_named_tracker_in_anchor_free_envs_unless_set_or_off():
     env = swarm_v0.parallel_env("cluttered_lab", num_robots=2)
-    opt = LocalizationWrapper(env, "anyamber", range_bias=None).tracker.opt
+    wrapped = LocalizationWrapper(env, "anyamber", range_bias=None)
+    opt = wrapped.tracker.opt
     assert (opt.heading_fit_misfit, opt.revote_frames) == (0.25, 3)
+    assert wrapped.tracker_options == {"heading_fit_misfit": 0.25, "revote_frames": 3}
     opt = LocalizationWrapper(env, "anyamber", range_bias=None, revote_frames=4).tracker.opt
     assert (opt.heading_fit_misfit, opt.revote_frames) == (0.25, 4)
     opt = LocalizationWrapper(env, "anyamber", range_bias=None, loop_options=False).tracker.opt
