@@ -71,7 +71,8 @@ def run_loop_bench(robots: int = 8, tracker: str = "pgo", seconds: float | None 
             rates[system].append(rate)
             steps[system].append(n)
     med = {k: float(np.median(v)) for k, v in rates.items()}
-    return {"scenario": scenario, "robots": robots, "tracker": tracker, "seconds": seconds,
+    return {"scenario": scenario, "robots": robots, "tracker": tracker,
+            "tracker_options": wrapped.tracker_options, "seconds": seconds,
             "round": "episode" if seconds is None else "timed", "repeats": repeats,
             "machine": platform.processor() or platform.machine(),
             "results": [{"system": k, "env_steps_per_s": med[k],

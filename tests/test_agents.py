@@ -241,7 +241,7 @@ def test_bench_loop_rounds_are_whole_episodes_by_default():
     from agents.bench import run_loop_bench
     res = run_loop_bench(robots=2, tracker="oracle", repeats=2)
     plain, wrapped = res["results"]
-    assert res["round"] == "episode" and res["seconds"] is None
+    assert res["round"] == "episode" and res["seconds"] is None and res["tracker_options"] == {}
     assert plain["steps"] == wrapped["steps"] and min(plain["steps"]) > 1
     assert len(wrapped["rounds"]) == 2 and res["ratio_wrapped_over_plain"] > 0
     with pytest.raises(ValueError, match="seconds"):
