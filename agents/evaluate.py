@@ -234,8 +234,7 @@ def validate(runner: PolicyRunner, scenario: str, robots: int, tracker: str,
     :func:`evaluate` (``success_rate``, ``return``, ...)."""
     wrapped = _make_tracker_env(runner, scenario, robots, tracker, dict(tracker_kwargs), seed,
                                 None)
-    return _summarize(runner, tracker, robots, _rows(runner, wrapped, _seeds(seed, episodes)),
-                      wrapped.tracker_options)
+    return _summarize(runner, tracker, robots, *_rows(runner, wrapped, _seeds(seed, episodes)))
 
 
 def _seeds(seed: int, episodes: int) -> list[int]:
@@ -243,8 +242,9 @@ def _seeds(seed: int, episodes: int) -> list[int]:
 
 
 def _rows(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper,
-          seeds: list[int]) -> list[dict[str, float]]:
-    return [run_episode(runner, wrapped, s) for s in seeds]
+          seeds: list[int]) -> tuple[list[dict[str, float]], dict[str, Any]]:
+    """The episodes ``seeds`` on ``wrapped``, and the options its tracker was built with."""
+    return [run_episode(runner, wrapped, s) for s in seeds], wrapped.tracker_options
 
 
 def _episodes(policy: str | Path, make: tuple, seeds: list[int]
@@ -254,7 +254,8 @@ def _episodes(policy: str | Path, make: tuple, seeds: list[int]
     env's tracker options."""
     import torch
     torch.set_num_threads(1)
-    return _serial_rows(load_policy(policy), make, seeds)
+    runner = load_policy(policy)
+    return _rows(runner, _make_env(runner, *make), seeds)
 
 
 def _parallel_rows(pool: Any, workers: int, policy: str | Path, make: tuple,
@@ -269,13 +270,6 @@ def _parallel_rows(pool: Any, workers: int, policy: str | Path, make: tuple,
         rows, options = fut.result()
         by_seed.update(zip(part, rows, strict=True))
     return [by_seed[s] for s in seeds], options
-
-
-def _serial_rows(runner: PolicyRunner | ScriptedRunner, make: tuple, seeds: list[int]
-                 ) -> tuple[list[dict[str, float]], dict[str, Any]]:
-    """The episodes ``seeds`` in this process, and the env's tracker options."""
-    wrapped = _make_env(runner, *make)
-    return _rows(runner, wrapped, seeds), wrapped.tracker_options
 
 
 def _pool(workers: int) -> Any:
@@ -329,7 +323,7 @@ def _evaluate_all(policy: str | Path, runner: PolicyRunner | ScriptedRunner, tra
             t0 = time.perf_counter()
             make = (scenario, n, spec, seed, max_steps, env)
             seeds = _seeds(seed, episodes)
-            rows, options = _serial_rows(runner, make, seeds) if pool is None \
+            rows, options = _rows(runner, _make_env(runner, *make), seeds) if pool is None \
                 else _parallel_rows(pool, workers, policy, make, seeds)
             res = _summarize(runner, spec, n, rows, options)
             res["wall_s"] = time.perf_counter() - t0
