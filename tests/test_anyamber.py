@@ -183,7 +183,7 @@ def test_tiny_finetune_lowers_rmse(torch_one_thread):
 
 
 def test_update_many_equals_one_by_one(torch_one_thread, seq, anchored, model):
-    from amber_loc.trackers.anyamber import update_many
+    from amber_loc.trackers import update_many
     seqs = [seq, seq.slice(5), seq.slice(10)]
     single = [AnyAmberTracker(model) for _ in seqs]
     batched = [AnyAmberTracker(model, single[0].aopt) for _ in seqs]
@@ -376,7 +376,7 @@ def test_cpgo_runs_full_iterations_while_a_view_settles(torch_one_thread, seq, a
 def test_update_many_with_views_of_different_ages(torch_one_thread, seq, model):
     """One tracker still settling, one past it: the batched CPGO splits by iteration count
     and still equals one-by-one updates."""
-    from amber_loc.trackers.anyamber import update_many
+    from amber_loc.trackers import update_many
     opts = AnyAmberOptions(settle_frames=3)
     single = [AnyAmberTracker(model, opts) for _ in range(2)]
     batched = [AnyAmberTracker(model, opts) for _ in range(2)]
@@ -408,12 +408,12 @@ def test_single_tag_robot_frame_views_fuse_the_rpgo_prior(torch_one_thread, seq,
         assert [tr._fuses(p) for p in tr.recorded] == [expect] * len(tr.recorded)
 
 
-def test_joint_prior_in_cpgo_keeps_rpgo_per_robot_and_refuses_batching(torch_one_thread, seq,
-                                                                         model):
+def test_joint_prior_in_cpgo_keeps_rpgo_per_robot_and_batches_alone(torch_one_thread, seq,
+                                                                      model):
     """``pgo.joint_prior``: CPGO takes the view's joint covariance, RPGO EGAT's per-robot
-    priors; both write the joint covariance back (state and joint blocks agree), and the
-    batched update refuses it."""
-    from amber_loc.trackers.anyamber import update_many
+    priors; both write the joint covariance back (state and joint blocks agree); in a batch
+    such trackers solve alone and give what they give one by one."""
+    from amber_loc.trackers import update_many
     from amber_loc.trackers.pgo import PGOOptions
     opt = AnyAmberOptions(pgo=PGOOptions(joint_prior="ring"))
     tr = AnyAmberTracker(model, opt)
@@ -425,8 +425,13 @@ def test_joint_prior_in_cpgo_keeps_rpgo_per_robot_and_refuses_batching(torch_one
             b = tr._joint.blocks(v)
             n = b.shape[0]
             assert np.array_equal(b[np.arange(n), :, np.arange(n), :], tr.cov[v])
-    with pytest.raises(ValueError, match="joint_prior"):
-        update_many([tr, AnyAmberTracker(model, opt)], [seq.frame(0), seq.frame(0)])
+    single = [AnyAmberTracker(model, opt) for _ in range(2)]
+    batched = [AnyAmberTracker(model, opt) for _ in range(2)]
+    for t in range(6):
+        frames = [seq.frame(t), seq.frame(t + 3)]
+        want = [s.update(f) for s, f in zip(single, frames)]
+        for w, g in zip(want, update_many(batched, frames)):
+            np.testing.assert_allclose(g.poses, w.poses, atol=1e-6)  # EGAT batched: float32
 
 
 class _StubStream:

@@ -161,7 +161,7 @@ def test_update_many_runs_start_hypotheses_like_one_by_one(lab_seq, torch_one_th
     import torch
 
     from amber_loc.model import AnyAmberModel
-    from amber_loc.trackers.anyamber import AnyAmberOptions, AnyAmberTracker, update_many
+    from amber_loc.trackers import AnyAmberOptions, AnyAmberTracker, update_many
     torch.manual_seed(0)
     model = AnyAmberModel()
     opt = AnyAmberOptions(pgo=PGOOptions(start_hypotheses=3, start_frames=6))

@@ -11,6 +11,7 @@ from .pgo import PGOOptions, PGOTracker, associate_nearest, batch_factors  # noq
 
 __all__ += ["PGOTracker", "PGOOptions", "associate_nearest", "batch_factors"]
 
-from .anyamber import ABLATIONS, AnyAmberOptions, AnyAmberTracker, update_many  # noqa: E402
+from .anyamber import ABLATIONS, AnyAmberOptions, AnyAmberTracker  # noqa: E402
+from .batch import update_many  # noqa: E402
 
 __all__ += ["AnyAmberTracker", "AnyAmberOptions", "ABLATIONS", "update_many"]

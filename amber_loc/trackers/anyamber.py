@@ -37,7 +37,6 @@ MRCLAM, which has no UWB, EGAT's corrections otherwise accumulated to 178 m).
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -51,10 +50,10 @@ from ..model import AnyAmberModel
 from ..nn.egat import graphs_from_problems
 from ..problem import REF_MAP, Problem
 from .base import Estimate
-from .pgo import PGOOptions, PGOTracker, single_tag, single_thread, solve_problems
+from .pgo import PGOOptions, PGOTracker, single_tag
 
 __all__ = ["AnyAmberOptions", "AnyAmberTracker", "ABLATIONS", "egat_forward", "egat_taken",
-           "fuse_prior", "keep_unobservable", "update_many"]
+           "fuse_prior", "keep_unobservable"]
 
 
 @dataclass(frozen=True)
@@ -369,11 +368,6 @@ class AnyAmberTracker(PGOTracker):
             return self.opt.iterations
         return self.aopt.cpgo_iterations
 
-    def _timed(self, name: str, t0: float) -> float:
-        t1 = time.perf_counter()
-        self.timings[name] = (t1 - t0) * 1e3
-        return t1
-
     def finetune_step(self, buffer: list[tuple[MeasurementFrame, GroundTruth]],
                       epochs: int = 1, max_problems: int = 64, lr: float = 3e-4) -> float:
         """One bounded online fine-tuning step of EGAT (through RPGO) on recent frames with
@@ -394,118 +388,16 @@ class AnyAmberTracker(PGOTracker):
         return float(losses[-1]) if losses else float("nan")
 
     # -- the frame ------------------------------------------------------------------------------
-    def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
-        self.model.check_layout(frame.layout)
-        a = self.aopt
-        with single_thread():
-            t0 = time.perf_counter()
-            refs = self._begin(frame)
-            values, sigma, bias = self._ranges(frame)
-            t0 = self._timed("gru" if a.gru else "ranges", t0)
-            problems = self._problems(frame, truth, values, sigma)
-            t0 = self._timed("problem", t0)
-            res, propagated = None, problems
-            if a.cpgo:
-                res = self._solve(problems, self._cpgo_iterations(frame), bias)
-                problems = self._from_state(problems)
-                t0 = self._timed("cpgo", t0)
-            if self.record:
-                self.recorded = problems
-            if a.egat:
-                problems = self._egat(problems, propagated)
-                t0 = self._timed("egat", t0)
-            if a.rpgo:  # EGAT's per-robot poses and covariances are RPGO's prior
-                res = self._solve(problems, a.rpgo_iterations, bias, joint_prior=False)
-                t0 = self._timed("rpgo", t0)
-            elif a.egat:
-                res = self._write(problems)
-            assert res is not None
-        info = {"association": self.opt.association, "stages": a.stages,
-                "ms": dict(self.timings)}
-        return self._starts.update(frame, truth, Estimate(frame.time, refs.copy(), *res, info))
+    @staticmethod
+    def _advance(members: list) -> list[Estimate]:
+        """Steps 1-6 for ``(tracker, frame, truth)`` members in one batch of views
+        (:func:`~.batch.advance_anyamber`); ``update`` is the PGO tracker's (batched with the
+        start hypotheses)."""
+        from .batch import advance_anyamber
+        return advance_anyamber(members)
 
     def _with_options(self, opt: PGOOptions) -> AnyAmberTracker:
         """A new tracker with the same model and options but PGO options ``opt`` (a start
         hypothesis: :meth:`~.pgo.PGOTracker._sibling`)."""
         return AnyAmberTracker(self.model, replace(self.aopt, pgo=opt), self.seed)
 
-
-def _split(arrays: tuple[np.ndarray, ...], counts: list[int]) -> list[tuple[np.ndarray, ...]]:
-    cuts = np.cumsum(counts)[:-1]
-    parts = [np.split(a, cuts) for a in arrays]
-    return [tuple(p[k] for p in parts) for k in range(len(counts))]
-
-
-def _solve_many(trackers, problems, iterations: int, bias) -> list:
-    counts = [len(p) for p in problems]
-    flat = [q for p in problems for q in p]
-    solved = solve_problems(flat, trackers[0].opt, iterations, bias)
-    return [tr._absorb(p, *part) for tr, p, part in zip(trackers, problems,
-                                                        _split(solved, counts))]
-
-
-def _solve_by_count(trackers, problems, iterations: list[int], bias) -> list:
-    """:func:`_solve_many` once per distinct count of ``iterations`` (one per tracker: CPGO's
-    :meth:`AnyAmberTracker._cpgo_iterations`), results in the trackers' order."""
-    res: list = [None] * len(trackers)
-    for it in sorted(set(iterations)):
-        ks = [k for k, c in enumerate(iterations) if c == it]
-        part = _solve_many([trackers[k] for k in ks], [problems[k] for k in ks], it, bias)
-        for k, r in zip(ks, part):
-            res[k] = r
-    return res
-
-
-def update_many(trackers: list[AnyAmberTracker],
-                frames: list[MeasurementFrame]) -> list[Estimate]:
-    """Advance several trackers (one per environment, same model and options) by one frame
-    each, with ONE batched CPGO solve, ONE EGAT call and ONE RPGO solve over all their views.
-    Equivalent to ``[t.update(f) for t, f in zip(trackers, frames)]``."""
-    if len(trackers) != len(frames):
-        raise ValueError(f"{len(trackers)} trackers but {len(frames)} frames")
-    if not trackers:
-        return []
-    first = trackers[0]
-    for t in trackers[1:]:
-        if t.model is not first.model or t.aopt != first.aopt:
-            raise ValueError("update_many needs trackers sharing one model and one options "
-                             "object; build them from the same AnyAmberModel and options")
-    if first.opt.joint_prior != "none":
-        raise ValueError(f"update_many does not batch joint covariances (AnyAmberOptions.pgo."
-                         f"joint_prior={first.opt.joint_prior!r}); use 'none' or call "
-                         "update() per tracker")
-    solo = [t._starts.wants(f) for t, f in zip(trackers, frames)]
-    if any(solo):  # start hypotheses run each tracker's own siblings: not batched
-        out = [t.update(f) if s else None for t, f, s in zip(trackers, frames, solo)]
-        rest = [k for k, s in enumerate(solo) if not s]
-        for k, e in zip(rest, update_many([trackers[k] for k in rest], [frames[k] for k in rest])):
-            out[k] = e
-        return out  # type: ignore[return-value]
-    for t, f in zip(trackers, frames):
-        t._starts.passed(f)
-    a = first.aopt
-    with single_thread():
-        refs, problems, bias = [], [], None
-        for t, f in zip(trackers, frames):
-            t.model.check_layout(f.layout)
-            refs.append(t._begin(f))
-            values, sigma, bias = t._ranges(f)
-            problems.append(t._problems(f, None, values, sigma))
-        res: list = [None] * len(trackers)
-        propagated = [q for p in problems for q in p]
-        if a.cpgo:
-            res = _solve_by_count(trackers, problems,
-                                  [t._cpgo_iterations(f) for t, f in zip(trackers, frames)], bias)
-            problems = [t._from_state(p) for t, p in zip(trackers, problems)]
-        if a.egat:
-            counts = [len(p) for p in problems]
-            flat = first._egat([q for p in problems for q in p], propagated)
-            cuts = np.cumsum([0, *counts])
-            problems = [flat[cuts[k]:cuts[k + 1]] for k in range(len(trackers))]
-        if a.rpgo:
-            res = _solve_many(trackers, problems, a.rpgo_iterations, bias)
-        elif a.egat:
-            res = [t._write(p) for t, p in zip(trackers, problems)]
-    info = {"association": first.opt.association, "stages": a.stages, "batched": len(frames)}
-    return [Estimate(f.time, r.copy(), out[0], out[1], out[2], dict(info))
-            for f, r, out in zip(frames, refs, res)]

@@ -24,12 +24,14 @@ times the tracker's cost for the first ``start_frames`` frames only. A time gap 
 ``reinit_gap`` starts the hypotheses again. Layouts whose start is not ambiguous this way
 (anchors, several tags per robot, the true association) never start them.
 
-Pipeline per frame while they run (:meth:`StartHypotheses.update`):
+Pipeline per frame while they run (:func:`~.batch.update_many` drives it; the owner and its
+siblings advance as one batch of views there):
 
-1. the owner's estimate, then every sibling's ``update`` on the frame;
-2. per view, each hypothesis's score; the reported hypothesis switches to the best one when
-   it is better by the margin;
-3. the estimate from the reported views; at frame ``start_frames``, the collapse.
+1. :meth:`StartHypotheses.begin_frame`: start a run where the frame calls for one;
+2. the owner and every sibling advance on the frame;
+3. :meth:`StartHypotheses.finish`: per view, each hypothesis's score, the reported hypothesis
+   switching to the best one when it is better by the margin; the estimate from the reported
+   views; at frame ``start_frames``, the collapse.
 
 Measured (PGO, lab test trajectory + 4 extra, 300 frames, the development sample; README,
 Table II baselines "Sessions 15-16", for the commands and the held-out figures): lab-los
@@ -43,7 +45,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from amber_env.measurements import GroundTruth, MeasurementFrame
+from amber_env.measurements import MeasurementFrame
 
 from .base import Estimate
 
@@ -93,15 +95,14 @@ class StartHypotheses:
     def active(self) -> bool:
         return bool(self.siblings)
 
-    def wants(self, frame: MeasurementFrame) -> bool:
-        """Whether :meth:`update` will run siblings on ``frame`` (running, or starting)."""
-        return self.active or (self._starts(frame) and self._applies(frame))
-
-    def passed(self, frame: MeasurementFrame) -> None:
-        """``frame`` was tracked without :meth:`update` (a batched call, where :meth:`wants`
-        was False): only its time is noted."""
-        assert not self.active
+    def begin_frame(self, frame: MeasurementFrame) -> list[PGOTracker]:
+        """Step 0 of a frame: start a run (the first frame, or after a gap the owner
+        re-initializes on) where the layout calls for one; returns the siblings to advance on
+        ``frame`` beside the owner (none when not running)."""
+        if self._starts(frame):
+            self._begin(self._make_siblings() if self._applies(frame) else [])
         self._t_prev = frame.time
+        return self.siblings
 
     def _applies(self, frame: MeasurementFrame) -> bool:
         o = self.owner.opt
@@ -112,16 +113,15 @@ class StartHypotheses:
         t = self._t_prev
         return t is None or not 0 <= frame.time - t <= self.owner.opt.reinit_gap
 
-    def update(self, frame: MeasurementFrame, truth: GroundTruth | None,
-               est: Estimate) -> Estimate:
-        """The owner's estimate ``est`` of ``frame``, its views replaced by the reported
-        hypotheses' while they run."""
-        if self._starts(frame):
-            self._begin(self._make_siblings() if self._applies(frame) else [])
-        self._t_prev = frame.time
+    def finish(self, frame: MeasurementFrame, est: Estimate,
+               sibling_estimates: list[Estimate]) -> Estimate:
+        """Steps 2-3: the owner's estimate ``est`` of ``frame``, its views replaced by the
+        reported hypotheses' while they run (``sibling_estimates``: of :meth:`begin_frame`'s
+        siblings, in order, after they advanced on ``frame``)."""
         if not self.active:
             return est
-        ests = [est] + [s.update(frame, truth) for s in self.siblings]
+        assert len(sibling_estimates) == len(self.siblings)
+        ests = [est, *sibling_estimates]
         self._choose(self._scores(frame))
         views = np.arange(self.chosen.size)
         poses, cov, valid = (np.stack([getattr(ests[h], a)[v] for v, h in zip(views, self.chosen)])

@@ -390,12 +390,17 @@ class PGOTracker:
         return np.arange(n) if self.opt.decentralized else np.array([0])
 
     def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
-        refs = self._begin(frame)
-        values = None if self.opt.gate_sigma is None else self._gated(frame)
-        problems = self._problems(frame, truth, values, self.opt.range_sigma)
-        res = self._solve(problems)
-        est = Estimate(frame.time, refs.copy(), *res, {"association": self.opt.association})
-        return self._starts.update(frame, truth, est)
+        """The estimate of ``frame``: this tracker and its running start hypotheses advanced
+        as one batch (:func:`~.batch.update_many`)."""
+        from .batch import update_many
+        return update_many([self], [frame], [truth])[0]
+
+    @staticmethod
+    def _advance(members: list) -> list[Estimate]:
+        """Advance ``(tracker, frame, truth)`` members of this class by their frames in one
+        batch, start hypotheses aside (:func:`~.batch.advance_pgo`)."""
+        from .batch import advance_pgo
+        return advance_pgo(members)
 
     def _warming(self, frame: MeasurementFrame, v: int) -> bool:
         """A :meth:`_ring_view` in its first ``warmup_frames`` frames: its bearings are not
@@ -727,11 +732,13 @@ class PGOTracker:
 
     def _problems(self, frame: MeasurementFrame, truth: GroundTruth | None,
                   values: np.ndarray | list[np.ndarray] | None,
-                  sigma: np.ndarray | float) -> list:
+                  sigma: np.ndarray | float, ranged: Any = ...) -> list:
         """One :class:`~amber_loc.problem.Problem` per view from the predicted state;
-        ``values`` (M,) or one (M,) array per view (NaN: dropped)."""
+        ``values`` (M,) or one (M,) array per view (NaN: dropped). ``ranged``: this frame's
+        :meth:`_ranged_labels` where the caller has them (a batch shares them: they depend on
+        the frame and the options alone)."""
         problems = []
-        ranged = self._ranged_labels(frame)
+        ranged = self._ranged_labels(frame) if ranged is ... else ranged
         for v, ref in enumerate(self.refs):
             val = values[v] if isinstance(values, list) else values
             assoc = self._association(frame, v, truth, ranged)
