@@ -13,6 +13,11 @@ single-tag views run six trackers for an episode's first 30 frames) weighs as it
 short timed rounds never leave an episode's first frames and so measure the start-up alone
 (session 24, 8 robots, PGO: 6.0 env steps/s over 3-s rounds against 23.0 over whole
 episodes; AnyAmber 3.8 against 14.3).
+
+``envs > 1`` steps that many copies side by side: the plain envs in turn, the wrapped ones
+(replicas of one wrapper, one tracker model) in lockstep with their trackers in one batch per
+step (:func:`amber_loc.lockstep.step_many`); rates are env steps per second summed over the
+copies, copy ``c`` of round ``r`` from ``reset(seed=r * envs + c)``.
 """
 
 from __future__ import annotations
@@ -31,37 +36,62 @@ __all__ = ["run_loop_bench"]
 TARGET_ENV_STEPS = 1500.0
 
 
-def _rate(env: Any, actions: np.ndarray, seconds: float | None, seed: int
+def _rate(envs: list[Any], actions: np.ndarray, seconds: float | None, seed: int
           ) -> tuple[float, int]:
-    """(env steps per second, steps) over ``seconds`` (resetting at episode ends), or over the
-    one episode from ``reset(seed=seed)`` with ``seconds=None``."""
-    env.reset(seed=seed)
-    agents = list(env.possible_agents)
+    """(env steps per second summed over ``envs``, steps) over ``seconds`` (resetting at
+    episode ends), or over one episode of every env (copy ``c`` from ``reset(seed=seed *
+    len(envs) + c)``) with ``seconds=None``. Wrapped envs step together
+    (:func:`~amber_loc.lockstep.step_many`: their trackers in one batch), plain ones in turn."""
+    from amber_loc.lockstep import step_many
+    for c, env in enumerate(envs):
+        env.reset(seed=seed * len(envs) + c)
+    agents = list(envs[0].possible_agents)
+    wrapped = isinstance(envs[0], LocalizationWrapper)
     steps, t0 = 0, time.perf_counter()
-    while (env.agents if seconds is None else time.perf_counter() - t0 < seconds):
-        if not env.agents:
-            env.reset()
-        env.step({a: actions[steps % len(actions), i] for i, a in enumerate(agents)})
-        steps += 1
+    while (any(e.agents for e in envs) if seconds is None
+           else time.perf_counter() - t0 < seconds):
+        if seconds is not None:
+            for env in envs:
+                if not env.agents:
+                    env.reset()
+        live = [e for e in envs if e.agents]
+        act = {a: actions[steps // len(envs) % len(actions), i] for i, a in enumerate(agents)}
+        if wrapped:
+            step_many(live, [act] * len(live))
+        else:
+            for env in live:
+                env.step(act)
+        steps += len(live)
     return steps / (time.perf_counter() - t0), steps
 
 
+def _systems(robots: int, tracker: str, scenario: str, envs: int
+             ) -> tuple[list[Any], list[LocalizationWrapper]]:
+    """``envs`` plain envs and ``envs`` wrapped ones (replicas of the first: one model)."""
+    from .evaluate import parse_tracker
+    name, kw = parse_tracker(tracker)  # a spec of `amber evaluate`: "pgo:start_hypotheses=1"
+    plain = [swarm_v0.parallel_env(scenario, num_robots=robots) for _ in range(envs)]
+    first = LocalizationWrapper(swarm_v0.parallel_env(scenario, num_robots=robots), name,
+                                seed=0, **kw)
+    wrapped = [first] + [first.replicate(swarm_v0.parallel_env(scenario, num_robots=robots),
+                                         seed=0) for _ in range(envs - 1)]
+    return plain, wrapped
+
+
 def run_loop_bench(robots: int = 8, tracker: str = "pgo", seconds: float | None = None,
-                   repeats: int = 3, scenario: str = "cluttered_lab") -> dict[str, Any]:
-    """Median env steps/s of the plain and the wrapped env; see the module docstring."""
+                   repeats: int = 3, scenario: str = "cluttered_lab", envs: int = 1
+                   ) -> dict[str, Any]:
+    """Median env steps/s of the plain and the wrapped env(s); see the module docstring."""
     if seconds is not None and not seconds > 0:
         raise ValueError(f"seconds={seconds!r} must be > 0, or None for whole episodes")
     if repeats < 1:
         raise ValueError(f"repeats={repeats!r} must be >= 1")
+    if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
+        raise ValueError(f"envs={envs!r} must be an integer >= 1 (envs stepped side by side)")
     import torch
-
-    from .evaluate import parse_tracker
     torch.set_num_threads(1)
-    name, kw = parse_tracker(tracker)  # a spec of `amber evaluate`: "pgo:start_hypotheses=1"
-    plain = swarm_v0.parallel_env(scenario, num_robots=robots)
-    wrapped = LocalizationWrapper(swarm_v0.parallel_env(scenario, num_robots=robots), name,
-                                  seed=0, **kw)
-    dim = plain.action_space(plain.possible_agents[0]).shape[0]
+    plain, wrapped = _systems(robots, tracker, scenario, envs)
+    dim = plain[0].action_space(plain[0].possible_agents[0]).shape[0]
     actions = np.random.default_rng(0).uniform(-1, 1, (256, robots, dim)).astype(np.float32)
     rates: dict[str, list[float]] = {"plain": [], "wrapped": []}
     steps: dict[str, list[int]] = {"plain": [], "wrapped": []}
@@ -71,8 +101,8 @@ def run_loop_bench(robots: int = 8, tracker: str = "pgo", seconds: float | None 
             rates[system].append(rate)
             steps[system].append(n)
     med = {k: float(np.median(v)) for k, v in rates.items()}
-    return {"scenario": scenario, "robots": robots, "tracker": tracker,
-            "tracker_options": wrapped.tracker_options, "seconds": seconds,
+    return {"scenario": scenario, "robots": robots, "tracker": tracker, "envs": envs,
+            "tracker_options": wrapped[0].tracker_options, "seconds": seconds,
             "round": "episode" if seconds is None else "timed", "repeats": repeats,
             "machine": platform.processor() or platform.machine(),
             "results": [{"system": k, "env_steps_per_s": med[k],

@@ -82,7 +82,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     res = evaluate(args.policy or DEFAULT_POLICY, _split(args.trackers), episodes=args.episodes,
                    robots=robots, scenario=args.scenario, seed=args.seed,
                    max_steps=args.max_steps, progress=not args.quiet,
-                   env=parse_env_overrides(args.env or []), workers=args.workers)
+                   env=parse_env_overrides(args.env or []), workers=args.workers,
+                   lockstep=args.lockstep)
     if args.plots:
         plot_results(res, args.plots)
     _write_json(res, args.json)
@@ -92,7 +93,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
     from .bench import run_loop_bench
     res = run_loop_bench(robots=args.robots, tracker=args.tracker, seconds=args.seconds,
-                         repeats=args.repeats, scenario=args.scenario)
+                         repeats=args.repeats, scenario=args.scenario, envs=args.envs)
     _write_json(res, args.json)
     return 0
 
@@ -120,6 +121,9 @@ def add_agent_commands(sub: Any, bench_sub: Any) -> None:
     e.add_argument("--max-steps", type=int, default=None)
     e.add_argument("--workers", type=int, default=1,
                    help="processes for the episodes (the same results; default 1)")
+    e.add_argument("--lockstep", type=int, default=1,
+                   help="episodes run side by side per process, trackers batched (equal up "
+                        "to float rounding; default 1)")
     e.add_argument("--env", action="append", metavar="KEY=VALUE",
                    help="env config override by dotted path, repeatable "
                         "(e.g. task.feasible_turns=false)")
@@ -135,4 +139,6 @@ def add_agent_commands(sub: Any, bench_sub: Any) -> None:
     bl.add_argument("--seconds", type=float, default=None,
                     help="timed rounds of this many seconds (default: whole episodes)")
     bl.add_argument("--repeats", type=int, default=3)
+    bl.add_argument("--envs", type=int, default=1,
+                    help="envs side by side, the wrapped ones' trackers batched (default 1)")
     bl.set_defaults(func=_cmd_bench_loop)

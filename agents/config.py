@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from amber_env.checked import Checked, choice, num
+from amber_env.checked import Checked, choice, flag, num
 
 __all__ = ["TrainConfig", "load_train_config", "CONFIG_DIR"]
 
@@ -48,7 +48,9 @@ class TrainConfig(Checked):
     estimates (``estimate``), labels its states; ``dagger_episodes`` episodes per round
     and robot count, teacher-driven steps with probability ``dagger_beta ** round``,
     ``dagger_epochs`` passes over the aggregated data at ``dagger_learning_rate``
-    (:mod:`agents.dagger`).
+    (:mod:`agents.dagger`). ``lockstep`` steps the vec env's copies with their trackers in
+    one batch (:class:`~agents.vec_env.SwarmVecEnv`; faster with a tracker in the loop, the
+    same transitions up to float rounding).
     """
 
     name: str = "run"
@@ -59,6 +61,7 @@ class TrainConfig(Checked):
     tracker: str = "oracle"
     tracker_kwargs: dict[str, Any] = field(default_factory=dict)
     covariance_features: bool = False
+    lockstep: bool = flag(False)
     neighbours: int = num(4, 0, integer=True)
     seed: int = num(0, 0, integer=True)
     total_timesteps: int = num(1_000_000, 0, integer=True)

@@ -26,6 +26,14 @@ Tracker specs: a name (``pgo``) or a name with options ``noisy-oracle:sigma_m=0.
 worker on its own env built exactly as the serial run builds it. An episode's outcome depends
 only on its seed (``reset(seed=...)`` reseeds the env, its noise models and the tracker, tested),
 so the results are those of ``workers=1``, episode for episode; only ``wall_s`` changes.
+
+``lockstep > 1`` runs that many episodes side by side in each process, on copies of the
+tracker env sharing one tracker model (:func:`~agents.episodes.run_lockstep`), the trackers
+of the copies advanced in one batch per step (:func:`amber_loc.lockstep.step_many`). The rows
+equal those of ``lockstep=1`` up to the float rounding of the batched solves and network
+calls, which can flip a tracker's discrete choice later in an episode: a lockstep run repeats
+itself for the same ``lockstep`` (and ``workers``), but its episodes can differ from the
+one-by-one run's (README, "Localization in the loop", for how many did).
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ from amber_env import swarm_v0
 from amber_env.config import TaskConfig
 from amber_loc.wrappers import LocalizationWrapper
 
+from .episodes import lockstep_copies, run_episode, run_lockstep
 from .vec_env import pad_observations
 
 __all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
@@ -164,28 +173,6 @@ def load_policy(path: str | Path) -> PolicyRunner | ScriptedRunner:
     return ScriptedRunner() if str(path) == "scripted" else PolicyRunner(path)
 
 
-def run_episode(runner: PolicyRunner | ScriptedRunner, env: LocalizationWrapper, seed: int,
-                on_step: Any = None) -> dict[str, float]:
-    """One episode; returns success, return, collisions and rmse_m."""
-    obs, _ = env.reset(seed=seed)
-    k = env.unwrapped.k
-    ret, coll = 0.0, 0.0
-    sq: list[float] = []
-    info: dict[str, Any] = {}
-    while env.agents:
-        obs, rew, _, _, infos = env.step(runner.act(obs, k))
-        ret += float(np.mean(list(rew.values())))
-        coll += float(sum(i.get("collisions", 0) for i in infos.values()))
-        errs = [i["loc_error_m"] for i in infos.values() if np.isfinite(i["loc_error_m"])]
-        if errs:
-            sq.append(float(np.mean(np.square(errs))))
-        info = next(iter(infos.values()), {})
-        if on_step is not None:
-            on_step(env)
-    return {"success": float(bool(info.get("success", False))), "return": ret,
-            "collisions": coll, "rmse_m": float(np.sqrt(np.mean(sq))) if sq else float("nan")}
-
-
 def parse_env_overrides(items: list[str]) -> dict[str, Any]:
     """``["task.feasible_turns=false", "uwb.noise_std=0.2"]`` -> env keyword overrides
     (dotted paths of :class:`~amber_env.config.EnvConfig`; values parsed as YAML scalars)."""
@@ -242,12 +229,16 @@ def _seeds(seed: int, episodes: int) -> list[int]:
 
 
 def _rows(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper,
-          seeds: list[int]) -> tuple[list[dict[str, float]], dict[str, Any]]:
-    """The episodes ``seeds`` on ``wrapped``, and the options its tracker was built with."""
+          seeds: list[int], lockstep: int = 1) -> tuple[list[dict[str, float]], dict[str, Any]]:
+    """The episodes ``seeds`` on ``wrapped`` (``lockstep`` at a time on copies of it), and
+    the options its tracker was built with."""
+    if lockstep > 1:
+        envs = lockstep_copies(wrapped, min(lockstep, len(seeds)))
+        return run_lockstep(runner, envs, seeds), wrapped.tracker_options
     return [run_episode(runner, wrapped, s) for s in seeds], wrapped.tracker_options
 
 
-def _episodes(policy: str | Path, make: tuple, seeds: list[int]
+def _episodes(policy: str | Path, make: tuple, seeds: list[int], lockstep: int = 1
               ) -> tuple[list[dict[str, float]], dict[str, Any]]:
     """A worker of :func:`evaluate`: the episodes ``seeds`` on an env built from ``make``
     (:func:`_make_env`'s arguments after the runner) as the serial run builds it, and the
@@ -255,15 +246,16 @@ def _episodes(policy: str | Path, make: tuple, seeds: list[int]
     import torch
     torch.set_num_threads(1)
     runner = load_policy(policy)
-    return _rows(runner, _make_env(runner, *make), seeds)
+    return _rows(runner, _make_env(runner, *make), seeds, lockstep)
 
 
 def _parallel_rows(pool: Any, workers: int, policy: str | Path, make: tuple,
-                   seeds: list[int]) -> tuple[list[dict[str, float]], dict[str, Any]]:
+                   seeds: list[int], lockstep: int = 1
+                   ) -> tuple[list[dict[str, float]], dict[str, Any]]:
     """:func:`_episodes` with ``seeds`` dealt round-robin to ``workers`` processes of
     ``pool``; the rows in seed order and the tracker options (the same in every worker)."""
     parts = [seeds[w::workers] for w in range(workers) if seeds[w::workers]]
-    futures = [pool.submit(_episodes, policy, make, p) for p in parts]
+    futures = [pool.submit(_episodes, policy, make, p, lockstep) for p in parts]
     by_seed: dict[int, dict[str, float]] = {}
     options: dict[str, Any] = {}
     for part, fut in zip(parts, futures, strict=True):
@@ -284,17 +276,21 @@ def _pool(workers: int) -> Any:
 def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
              robots: list[int] | None = None, scenario: str = "cluttered_lab", seed: int = 1000,
              max_steps: int | None = None, progress: bool = False,
-             env: dict[str, Any] | None = None, workers: int = 1) -> dict[str, Any]:
+             env: dict[str, Any] | None = None, workers: int = 1,
+             lockstep: int = 1) -> dict[str, Any]:
     """Evaluate ``policy`` under every tracker spec and robot count; see the module doc.
     ``env``: env config overrides by dotted path (``{"task.feasible_turns": False}``);
-    ``workers``: processes for the episodes (the same results, see the module doc)."""
+    ``workers``: processes for the episodes (the same results, see the module doc);
+    ``lockstep``: episodes each process runs side by side, trackers batched (module doc)."""
     import torch
     torch.set_num_threads(1)
     if episodes < 1:
         raise ValueError(f"episodes={episodes!r} must be >= 1")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers={workers!r} must be an integer >= 1 (processes for the "
-                         "episodes; 1 runs them in this process)")
+    for name, value, what in (("workers", workers, "processes for the episodes; 1 runs them "
+                               "in this process"), ("lockstep", lockstep, "episodes run side "
+                                                    "by side per process; 1 runs them one by one")):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name}={value!r} must be an integer >= 1 ({what})")
     if not trackers:
         raise ValueError("trackers must name at least one tracker")
     runner = load_policy(policy)
@@ -302,11 +298,12 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
     pool = _pool(workers)
     try:
         results = _evaluate_all(policy, runner, trackers, episodes, robots or [4], scenario,
-                                seed, max_steps, progress, env, pool, workers)
+                                seed, max_steps, progress, env, (pool, workers, lockstep))
     finally:
         if pool is not None:
             pool.shutdown()
-    out: dict[str, Any] = {"scenario": scenario, "seed": seed, "results": results}
+    out: dict[str, Any] = {"scenario": scenario, "seed": seed, "lockstep": lockstep,
+                           "results": results}
     if env:
         out["env_overrides"] = dict(env)
     return out
@@ -315,16 +312,18 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
 def _evaluate_all(policy: str | Path, runner: PolicyRunner | ScriptedRunner, trackers: list[str],
                   episodes: int, robots: list[int], scenario: str, seed: int,
                   max_steps: int | None, progress: bool, env: dict[str, Any] | None,
-                  pool: Any, workers: int) -> list[dict[str, Any]]:
-    """The summary rows of :func:`evaluate`, robot count by robot count, tracker by tracker."""
+                  how: tuple[Any, int, int]) -> list[dict[str, Any]]:
+    """The summary rows of :func:`evaluate`, robot count by robot count, tracker by tracker
+    (``how``: the process pool or None, the workers and the lockstep count)."""
+    pool, workers, lockstep = how
     results = []
     for n in robots:
         for spec in trackers:
             t0 = time.perf_counter()
             make = (scenario, n, spec, seed, max_steps, env)
             seeds = _seeds(seed, episodes)
-            rows, options = _rows(runner, _make_env(runner, *make), seeds) if pool is None \
-                else _parallel_rows(pool, workers, policy, make, seeds)
+            rows, options = _rows(runner, _make_env(runner, *make), seeds, lockstep) \
+                if pool is None else _parallel_rows(pool, workers, policy, make, seeds, lockstep)
             res = _summarize(runner, spec, n, rows, options)
             res["wall_s"] = time.perf_counter() - t0
             results.append(res)

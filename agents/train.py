@@ -78,7 +78,7 @@ def make_vec_env(cfg: TrainConfig) -> SwarmVecEnv | VecNormalize:
     """The slot vec env of a config; rewards scaled by SB3's ``VecNormalize`` (running
     return std, observations untouched, so the saved policy needs no statistics)."""
     venv = SwarmVecEnv(make_env_fn(cfg), cfg.slots, cfg.robots[0], cfg.neighbours,
-                       cfg.covariance_features)
+                       cfg.covariance_features, lockstep=cfg.lockstep)
     if cfg.normalize_reward:
         return VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=cfg.gamma)
     return venv

@@ -12,6 +12,12 @@ Episodes end for a copy when its env has no agents left; the copy is reset at on
 finished slots get ``terminal_observation``, ``episode`` (``r``: the robot's return, ``l``:
 length) and ``is_success`` infos (SB3 logs ``rollout/success_rate`` from them).
 
+``lockstep=True`` builds the copies of a :class:`~amber_loc.wrappers.LocalizationWrapper` env
+as replicas of the first (one tracker model) and steps them with their trackers in one batch
+(:func:`amber_loc.lockstep.step_many`): the same transitions up to the float rounding of the
+batched trackers, which can part an episode from the unbatched one (``TrainConfig.lockstep``;
+off by default, so the shipped trainings repeat).
+
 Seeding: :meth:`seed` (called by ``PPO(seed=...)``) fixes the seed of the next :meth:`reset`;
 copy ``c`` is reset with ``seed + c`` and later episodes follow each env's own generator. The
 fresh copies of a curriculum stage (:meth:`set_robots`) are reset with
@@ -29,7 +35,10 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from amber_env.belief import NEIGHBOUR_FEATURES
+from amber_env.swarm import SwarmEnv
 from amber_env.tasks.base import EXTRA, ODOM, OWN, TARGET
+from amber_loc.lockstep import step_many
+from amber_loc.wrappers import LocalizationWrapper
 
 __all__ = ["SwarmVecEnv", "pad_observations", "BASE_DIM", "obs_dim"]
 
@@ -61,8 +70,10 @@ class SwarmVecEnv(VecEnv):
     ``unwrapped`` is a ``SwarmEnv`` (optionally wrapped, e.g. by ``LocalizationWrapper``)."""
 
     def __init__(self, make_env: Callable[[int], Any], slots: int, robots: int, k_max: int,
-                 cov: bool = False) -> None:
-        self.make_env, self.k_max, self.cov = make_env, k_max, cov
+                 cov: bool = False, lockstep: bool = False) -> None:
+        if not isinstance(lockstep, bool):
+            raise TypeError(f"lockstep={lockstep!r} must be True or False")
+        self.make_env, self.k_max, self.cov, self.lockstep = make_env, k_max, cov, lockstep
         probe = make_env(robots)
         a0 = probe.possible_agents[0]
         high = float(probe.unwrapped.obs_bound)
@@ -89,14 +100,23 @@ class SwarmVecEnv(VecEnv):
         first = self._probe if self._probe is not None and \
             self._probe.unwrapped.cfg.num_robots == robots else None
         self._probe = None
-        self.envs = [first if (c == 0 and first is not None) else self.make_env(robots)
-                     for c in range(copies)]
+        self.envs = self._copies(first if first is not None else self.make_env(robots), copies)
         self.live_slots = copies * robots
         self._returns = np.zeros(self.num_envs)
         self._lengths = np.zeros(copies, int)
         self._obs = np.zeros((self.num_envs, self.obs_len), np.float32)
         if self._root_seed is not None:
             self._base_seed = self._root_seed + STAGE_SEED_STRIDE * robots
+
+    def _copies(self, first: Any, copies: int) -> list[Any]:
+        """``first`` and ``copies - 1`` more: from ``make_env``, or with ``lockstep``, where
+        ``first`` is a LocalizationWrapper right around a SwarmEnv, its replicas (one tracker
+        model: their trackers step in one batch, :func:`amber_loc.lockstep.step_many`)."""
+        if self.lockstep and isinstance(first, LocalizationWrapper) \
+                and isinstance(first.env, SwarmEnv):
+            cfg = first.unwrapped.cfg
+            return [first] + [first.replicate(SwarmEnv(config=cfg)) for _ in range(copies - 1)]
+        return [first] + [self.make_env(self.robots) for _ in range(copies - 1)]
 
     @property
     def swarm_cfg(self) -> Any:
@@ -127,11 +147,13 @@ class SwarmVecEnv(VecEnv):
         rewards = np.zeros(self.num_envs, np.float32)
         dones = np.zeros(self.num_envs, bool)
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        for c, env in enumerate(self.envs):
+        acts = [{a: self._actions[c * n + self._index(env, a)] for a in env.agents}
+                for c, env in enumerate(self.envs)]
+        batched = self.lockstep and all(isinstance(e, LocalizationWrapper) for e in self.envs)
+        stepped = step_many(self.envs, acts) if batched else [env.step(a) for env, a
+                                                              in zip(self.envs, acts)]
+        for c, (env, (obs, rew, term, _, info)) in enumerate(zip(self.envs, stepped)):
             base = c * n
-            agents = list(env.agents)
-            acts = {a: self._actions[base + self._index(env, a)] for a in agents}
-            obs, rew, term, trunc, info = env.step(acts)
             self._lengths[c] += 1
             for a, r in rew.items():
                 rewards[base + self._index(env, a)] = r

@@ -290,6 +290,7 @@ class LocalizationWrapper(BaseParallelWrapper):
         if not isinstance(loop_options, bool):
             raise TypeError(f"loop_options={loop_options!r} must be True or False")
         self.range_bias: float | None = None
+        self._named = isinstance(tracker, str)
         if isinstance(tracker, str):
             self.tracker_name = tracker
             if loop_options:
@@ -317,10 +318,35 @@ class LocalizationWrapper(BaseParallelWrapper):
         self.finetune_log: list[dict[str, float]] = []
         self._err_since: list[float] = []
         self._steps = 0
+        self._seed = seed
         self._seed_rng = np.random.default_rng(seed)
         self.estimate: Estimate | None = None
+        self._truth: GroundTruth | None = None  # the truth of the frame being localized
         self.truth_observations: dict[str, np.ndarray] = {}
         self._spaces = self._build_spaces()
+
+    def replicate(self, env: Any, seed: Any = ...) -> LocalizationWrapper:
+        """A wrapper of ``env`` (an env built like this one's) with this wrapper's settings,
+        seed (unless ``seed`` is given) and range bias, whose tracker is a fresh copy of this
+        one sharing its networks (``tracker.replica()`` where the tracker has it, else the
+        named tracker built again from :attr:`tracker_options`): the copies a lockstep batch
+        advances together (:func:`~amber_loc.lockstep.step_many`). Online fine-tuning of a
+        shared network reaches every copy."""
+        replica = getattr(self.tracker, "replica", None)
+        if replica is not None:
+            tracker = replica()
+        elif self._named:
+            tracker = get_tracker(self.tracker_name, **self.tracker_options)
+        else:
+            raise ValueError(f"cannot replicate tracker {self.tracker!r}: give it a replica() "
+                             "method or wrap it by name")
+        out = LocalizationWrapper(env, tracker, self.covariance_features,
+                                  self._seed if seed is ... else seed,
+                                  self.finetune_every, self.buffer.maxlen or 1, None, False)
+        out.tracker_name, out.range_bias, out._named = (self.tracker_name, self.range_bias,
+                                                        self._named)
+        out.tracker_options = dict(self.tracker_options)
+        return out
 
     # ---- spaces ---------------------------------------------------------------------------
     def _build_spaces(self) -> dict[str, gymnasium.spaces.Box]:
@@ -356,9 +382,29 @@ class LocalizationWrapper(BaseParallelWrapper):
         return obs, infos
 
     def step(self, actions: dict[str, Any]):
-        obs, rew, term, trunc, infos = self.env.step(actions)
-        self.truth_observations = dict(obs)
-        obs, err = self._localize(list(obs))
+        stepped = self._env_step(actions)
+        return self._finish_step(stepped, self.tracker.update(*self._tracker_input()))
+
+    def _env_step(self, actions: dict[str, Any]) -> tuple:
+        """The wrapped env's step (ground-truth observations kept), before the tracker."""
+        stepped = self.env.step(actions)
+        self.truth_observations = dict(stepped[0])
+        return stepped
+
+    def _tracker_input(self) -> tuple[MeasurementFrame, GroundTruth | None]:
+        """This step's frame and, for trackers that take it, the truth (kept in the
+        fine-tuning buffer when ``finetune_every``)."""
+        u = self.env.unwrapped
+        frame, truth = u.measurements(), u.ground_truth()
+        if self.finetune_every:
+            self.buffer.append((frame, truth))
+        self._truth = truth
+        return frame, truth if self.needs_truth else None
+
+    def _finish_step(self, stepped: tuple, est: Estimate):
+        """The step's results with observations rebuilt from the tracker's estimate ``est``."""
+        obs, rew, term, trunc, infos = stepped
+        obs, err = self._from_estimate(est, list(obs))
         for a in infos:
             infos[a] = {**infos[a], "loc_error_m": err[a]}
         self._steps += 1
@@ -367,11 +413,15 @@ class LocalizationWrapper(BaseParallelWrapper):
 
     # ---- localization ---------------------------------------------------------------------
     def _localize(self, keys: list[str]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        return self._from_estimate(self.tracker.update(*self._tracker_input()), keys)
+
+    def _from_estimate(self, est: Estimate, keys: list[str]
+                       ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        """Observations of ``keys`` from the estimate ``est`` of this step, and every agent's
+        localization error."""
         u = self.env.unwrapped
-        frame, truth = u.measurements(), u.ground_truth()
-        if self.finetune_every:
-            self.buffer.append((frame, truth))
-        est = self.tracker.update(frame, truth if self.needs_truth else None)
+        truth = self._truth
+        assert truth is not None, "_tracker_input() first"
         self.estimate = est
         views = np.array([est.view_of(i) for i in range(u.cfg.num_robots)])
         belief = Belief(est.poses[views, :, :3], est.poses[views, :, 3], est.valid[views])

@@ -329,7 +329,7 @@ def study_loop_speed(robots: str, seconds: float, repeats: int,
         rates: dict[Any, list[float]] = {on: [] for on in values}
         for r in range(repeats):
             for on in values:
-                rates[on].append(_rate(envs[on], actions,
+                rates[on].append(_rate([envs[on]], actions,
                                        seconds if setting == "labels" else None, r)[0])
         on, off = values
         rows.append({"robots": n, "setting": f"{field}={on} vs {off}",

@@ -86,6 +86,31 @@ def test_vec_env_slots_padding_and_dead_slots(tmp_path):
     assert venv.reset().shape == (5, obs_dim(4, False)) and venv.live_slots == 4
 
 
+def test_vec_env_in_lockstep_batches_the_copies_and_keeps_the_transitions(tmp_path):
+    """``lockstep=True``: the copies are replicas of the first wrapper (one tracker batch per
+    step) and give the transitions of the unbatched vec env (PGO in the loop, through an
+    episode end and reset); a non-bool raises."""
+    from dataclasses import replace
+
+    from amber_loc.lockstep import batch_key
+    cfg = replace(_tiny(tmp_path), tracker="pgo", env={"max_steps": 12})
+    runs, members = [], []
+    for lockstep in (False, True):
+        venv = SwarmVecEnv(make_env_fn(cfg), slots=6, robots=2, k_max=4, lockstep=lockstep)
+        venv.seed(3)
+        seen = [venv.reset()]
+        for t in range(16):
+            obs, rew, done, _ = venv.step(np.full((6, 2), 0.3 * np.sin(t), np.float32))
+            seen += [obs, rew[:, None], done[:, None]]
+        runs.append(np.concatenate(seen, 1))
+        assert len({batch_key(e.tracker) for e in venv.envs}) == 1
+        members.append(venv.envs[0].estimate.info["batched"])
+    assert members[1] == 3 * members[0]  # the three copies' trackers in one batch
+    np.testing.assert_allclose(runs[1], runs[0], atol=1e-5)
+    with pytest.raises(TypeError, match="lockstep"):
+        SwarmVecEnv(make_env_fn(cfg), slots=6, robots=2, k_max=4, lockstep=1)
+
+
 def test_extractor_is_permutation_invariant_and_ignores_empty_slots():
     import gymnasium
     space = gymnasium.spaces.Box(-50, 50, (obs_dim(4, True),), np.float32)
@@ -248,6 +273,20 @@ def test_bench_loop_rounds_are_whole_episodes_by_default():
         run_loop_bench(robots=2, tracker="oracle", seconds=0.0)
     with pytest.raises(ValueError, match="repeats"):
         run_loop_bench(robots=2, tracker="oracle", repeats=0)
+    with pytest.raises(ValueError, match="envs"):
+        run_loop_bench(robots=2, tracker="oracle", envs=0)
+
+
+def test_bench_loop_with_several_envs_counts_every_copy():
+    """``envs=2``: two copies side by side, their PGO trackers in one batch; a round is one
+    episode of each, so each system covers twice an episode's steps."""
+    from agents.bench import run_loop_bench
+    res = run_loop_bench(robots=2, tracker="pgo:start_hypotheses=1", repeats=1, envs=2,
+                         scenario="open_field")
+    plain, wrapped = res["results"]
+    assert res["envs"] == 2 and plain["steps"] == wrapped["steps"]
+    one = run_loop_bench(robots=2, tracker="oracle", repeats=1, scenario="open_field")
+    assert plain["steps"][0] == 2 * one["results"][0]["steps"][0]
 
 
 def test_evaluate_with_workers_gives_the_serial_results():
@@ -266,6 +305,25 @@ def test_evaluate_with_workers_gives_the_serial_results():
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="workers"):
             evaluate("scripted", ["pgo"], workers=bad, **kw)
+
+
+def test_evaluate_in_lockstep_gives_the_one_by_one_rows():
+    """``evaluate(lockstep=2)``: three episodes two at a time (the last alone), the PGO trackers
+    of the copies batched, give the one-by-one rows here (equal up to rounding by contract);
+    the noisy oracle's seeded errors too; bad counts raise."""
+    kw = dict(episodes=3, robots=[2], max_steps=25, seed=7)
+    one = evaluate("scripted", ["pgo", "noisy-oracle"], **kw)
+    two = evaluate("scripted", ["pgo", "noisy-oracle"], lockstep=2, **kw)
+    assert (one["lockstep"], two["lockstep"]) == (1, 2)
+    for a, b in zip(one["results"], two["results"], strict=True):
+        a.pop("wall_s"), b.pop("wall_s")
+        for key in ("return", "rmse_m", "collisions"):
+            assert b[key] == pytest.approx(a[key], rel=1e-6)
+        assert b["episode_success"] == a["episode_success"]
+        assert b["tracker_options"] == a["tracker_options"]
+    for bad in (0, 2.0, False):
+        with pytest.raises(ValueError, match="lockstep"):
+            evaluate("scripted", ["pgo"], lockstep=bad, **kw)
 
 
 def test_scripted_baseline_policy_runs_on_estimates():

@@ -379,6 +379,11 @@ class PGOTracker:
         """A start hypothesis (:mod:`~.multistart`): this tracker but for ``start_rank``."""
         return self._with_options(replace(self.opt, start_rank=rank, start_hypotheses=1))
 
+    def replica(self) -> PGOTracker:
+        """A fresh tracker with this one's options, seed and networks (shared, not copied):
+        one that :func:`~.batch.update_many` batches with this one."""
+        return self._with_options(self.opt)
+
     def _with_options(self, opt: PGOOptions) -> PGOTracker:
         """A new tracker like this one (its class, seed and networks) with PGO options ``opt``."""
         return PGOTracker(opt, self.seed, self.matcher_net)
