@@ -1,7 +1,9 @@
 """Validated frozen dataclasses: allowed ranges and choices declared on the fields.
 
 ``num(default, lo, hi, lo_open=..., hi_open=..., integer=..., finite=..., optional=...)``,
-``flag(default)`` and ``choice(default, *choices)`` declare a field's allowed values in its
+``flag(default)``, ``choice(default, *choices)`` and ``seq(default, lo, hi, integer=...,
+length=..., nonempty=..., ascending=..., choices=...)`` (a tuple whose items are such
+numbers, or ``choices``) declare a field's allowed values in its
 metadata (``default`` may be ``dataclasses.MISSING``: a required field); a dataclass
 deriving from :class:`Checked` checks every such field after ``__init__`` (``ValueError``
 naming ``Class.field=value`` and what is allowed) and then calls its own ``_check`` for
@@ -17,7 +19,7 @@ import math
 from dataclasses import field
 from typing import Any
 
-__all__ = ["num", "flag", "choice", "Checked", "check_field"]
+__all__ = ["num", "flag", "choice", "seq", "Checked", "check_field"]
 
 
 def num(default: Any, lo: float | None = None,
@@ -41,6 +43,56 @@ def choice(default: str, *choices: str) -> Any:
     return field(default=default, metadata={"choices": choices})
 
 
+def seq(default: tuple, lo: float | None = None, hi: float | None = None, *,
+        integer: bool = False, length: int | None = None, nonempty: bool = True,
+        ascending: bool = False, choices: tuple | None = None) -> Any:
+    """A tuple field: every item a finite number in ``[lo, hi]`` (ints only with
+    ``integer``; no bools) or, with ``choices``, one of them; ``length`` items exactly (else
+    any number, at least one with ``nonempty``); ``ascending``: items non-decreasing."""
+    rule = {"lo": lo, "hi": hi, "integer": integer, "length": length, "nonempty": nonempty,
+            "ascending": ascending, "choices": choices}
+    return field(default=default, metadata={"seq": rule})
+
+
+def _seq_item_ok(v: Any, rule: dict[str, Any]) -> bool:
+    if rule["choices"] is not None:
+        return v in rule["choices"]
+    kind = int if rule["integer"] else (int, float)
+    if isinstance(v, bool) or not isinstance(v, kind):
+        return False
+    if isinstance(v, float) and not math.isfinite(v):
+        return False
+    return (rule["lo"] is None or v >= rule["lo"]) and (rule["hi"] is None or v <= rule["hi"])
+
+
+def _seq_rule_text(rule: dict[str, Any]) -> str:
+    """``a tuple of 2 integers in [1, 16], ascending``-style words for an error."""
+    n = rule["length"]
+    if n is not None:
+        head = f"a tuple of {n} "
+    else:
+        head = "a non-empty tuple of " if rule["nonempty"] else "a tuple of "
+    if rule["choices"] is not None:
+        items = f"items of {list(rule['choices'])}"
+    else:
+        lo = "-inf" if rule["lo"] is None else rule["lo"]
+        hi = "inf" if rule["hi"] is None else rule["hi"]
+        items = f"{'integers' if rule['integer'] else 'numbers'} in [{lo}, {hi}]"
+    return head + items + (", ascending" if rule["ascending"] else "")
+
+
+def _check_seq(owner: str, name: str, value: Any, rule: dict[str, Any]) -> None:
+    ok = isinstance(value, tuple) and all(_seq_item_ok(v, rule) for v in value)
+    if ok:
+        n = rule["length"]
+        ok = len(value) == n if n is not None else bool(value) or not rule["nonempty"]
+    if ok and rule["ascending"]:
+        ok = all(a <= b for a, b in zip(value, value[1:]))
+    if not ok:
+        raise ValueError(f"{owner}.{name}={value!r} is not allowed; allowed "
+                         f"{_seq_rule_text(rule)}")
+
+
 class Checked:
     """Validates numeric ranges and string choices declared in field metadata."""
 
@@ -56,6 +108,9 @@ class Checked:
 def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
     """Raise ``ValueError`` when ``value`` breaks the rules in ``f``'s metadata."""
     meta = f.metadata
+    if "seq" in meta:
+        _check_seq(owner, f.name, value, meta["seq"])
+        return
     if "choices" in meta and value not in meta["choices"]:
         raise ValueError(f"{owner}.{f.name}={value!r} is not allowed; choose one of "
                          f"{list(meta['choices'])}")

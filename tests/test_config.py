@@ -76,6 +76,37 @@ def test_checked_right_open_ranges_required_fields_and_huge_ints():
             assert w in str(err.value), (w, str(err.value))
 
 
+def test_checked_tuples_check_every_item_the_length_and_the_order():
+    """``seq(...)``: a tuple field whose items are checked like ``num`` (or against choices),
+    with an exact length or non-emptiness and an optional ascending order."""
+    import dataclasses
+
+    from amber_env.checked import Checked, seq
+
+    @dataclasses.dataclass(frozen=True)
+    class Part(Checked):
+        span: tuple = seq((1, 4), 1, 16, integer=True, length=2, ascending=True)
+        dt: tuple = seq((0.1,), 0.02, 0.5)
+        kinds: tuple = seq(("a",), choices=("a", "b"))
+        widths: tuple = seq((), 1, integer=True, nonempty=False)
+
+    assert Part(span=(3, 3), dt=(0.02, 0.5), kinds=("b", "a"), widths=(8,)).span == (3, 3)
+    for kw, words in ((dict(span=(4, 1)), ["Part.span=(4, 1)", "2 integers in [1, 16], "
+                                                              "ascending"]),
+                      (dict(span=(1, 2, 3)), ["Part.span=(1, 2, 3)"]),
+                      (dict(span=[1, 2]), ["Part.span=[1, 2]"]),  # a list is not a tuple
+                      (dict(span=(1.0, 2)), ["integers"]),
+                      (dict(dt=()), ["Part.dt=()", "non-empty tuple of numbers in [0.02, 0.5]"]),
+                      (dict(dt=(float("nan"),)), ["Part.dt=(nan,)"]),
+                      (dict(dt=(True,)), ["Part.dt=(True,)"]),
+                      (dict(kinds=("c",)), ["Part.kinds=('c',)", "['a', 'b']"]),
+                      (dict(widths=(0,)), ["Part.widths=(0,)", "a tuple of integers in [1, inf]"])):
+        with pytest.raises(ValueError) as err:
+            Part(**kw)
+        for w in words:
+            assert w in str(err.value), (w, str(err.value))
+
+
 def test_unknown_scenario_lists_the_known_ones():
     with pytest.raises(ValueError, match="cluttered_lab"):
         swarm_v0.parallel_env("no_such_scene")

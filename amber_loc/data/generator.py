@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, num, seq
 from amber_env.config import (
     MAX_ANCHORS,
     MAX_ROBOTS,
@@ -96,36 +96,15 @@ _DETECTION_SLOTS = (4, 8, 12, 16)
 _OBSTACLE_GAP = 1.0
 
 
-def _pair(owner: str, name: str, value: Any, lo: int, hi: int) -> None:
-    ok = (isinstance(value, tuple) and len(value) == 2
-          and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
-          and lo <= value[0] <= value[1] <= hi)
-    if not ok:
-        raise ValueError(f"{owner}.{name}={value!r} must be a pair [lo, hi] of integers with "
-                         f"{lo} <= lo <= hi <= {hi}")
-
-
-def _subset(owner: str, name: str, value: Any, allowed: tuple[Any, ...]) -> None:
-    if not isinstance(value, tuple) or not value or any(v not in allowed for v in value):
-        raise ValueError(f"{owner}.{name}={value!r} must be a non-empty list of "
-                         f"{list(allowed)}")
-
-
-def _periods(owner: str, name: str, value: Any, lo: float, hi: float) -> None:
-    if not isinstance(value, tuple) or not value or any(
-            isinstance(d, bool) or not isinstance(d, (int, float)) or not lo <= d <= hi
-            for d in value):
-        raise ValueError(f"{owner}.{name}={value!r} must be a non-empty list of periods in "
-                         f"[{lo}, {hi}] s")
-
-
 @dataclass(frozen=True)
 class GeneratorConfig(Checked):
     """Bounds and probabilities of :func:`random_scene` (count pairs are inclusive)."""
 
-    robots: tuple[int, int] = (1, 16)
-    tags: tuple[int, int] = (1, 6)
-    anchors: tuple[int, int] = (0, 36)
+    robots: tuple[int, int] = seq((1, 16), 1, MAX_ROBOTS, integer=True, length=2,
+                                  ascending=True)
+    tags: tuple[int, int] = seq((1, 6), 1, MAX_TAGS, integer=True, length=2, ascending=True)
+    anchors: tuple[int, int] = seq((0, 36), 0, MAX_ANCHORS, integer=True, length=2,
+                                   ascending=True)
     single_robot_min_anchors: int = num(3, 1, MAX_ANCHORS, integer=True)
     p_no_anchors: float = num(0.35, 0.0, 1.0)
     p_aerial: float = num(0.35, 0.0, 1.0)
@@ -134,24 +113,18 @@ class GeneratorConfig(Checked):
     p_odometry_off: float = num(0.1, 0.0, 1.0)
     p_weak_z: float = num(0.15, 0.0, 1.0)
     p_fast: float = num(0.25, 0.0, 1.0)
-    layouts: tuple[str, ...] = LAYOUT_FAMILIES
-    kinds: tuple[str, ...] = KINDS
-    dt: tuple[float, ...] = (0.1,)
+    layouts: tuple[str, ...] = seq(LAYOUT_FAMILIES, choices=LAYOUT_FAMILIES)
+    kinds: tuple[str, ...] = seq(KINDS, choices=KINDS)
+    dt: tuple[float, ...] = seq((0.1,), 0.02, 0.5)  # control periods (s)
     max_arena: float = num(150.0, 10.0, 500.0)
 
     def _check(self) -> None:
         o = "GeneratorConfig"
-        _pair(o, "robots", self.robots, 1, MAX_ROBOTS)
-        _pair(o, "tags", self.tags, 1, MAX_TAGS)
-        _pair(o, "anchors", self.anchors, 0, MAX_ANCHORS)
         m = self.single_robot_min_anchors
         if self.robots[0] == 1 and self.anchors[1] < m:
             raise ValueError(f"{o}.anchors={self.anchors!r} is not allowed with robots="
                              f"{self.robots!r}: single-robot scenes need anchors[1] >= "
                              f"single_robot_min_anchors={m}")
-        _subset(o, "layouts", self.layouts, LAYOUT_FAMILIES)
-        _subset(o, "kinds", self.kinds, KINDS)
-        _periods(o, "dt", self.dt, 0.02, 0.5)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from amber_env.checked import Checked, choice, flag, num
+from amber_env.checked import Checked, choice, flag, num, seq
 
 __all__ = ["RangeFilter", "RangeFilterConfig", "FilterState", "range_nll", "DEFAULT_LAMBDA_D"]
 
@@ -81,10 +81,10 @@ class RangeFilterConfig(Checked):
 
     window: int = num(50, 1, integer=True)
     scale: float = num(1.0, 0.0, lo_open=True, finite=True)
-    conv_channels: tuple[int, ...] = (32, 64, 64, 64)
+    conv_channels: tuple[int, ...] = seq((32, 64, 64, 64), 1, integer=True)
     hidden: int = num(64, 1, integer=True)
     layers: int = num(3, 1, integer=True)
-    head_hidden: tuple[int, ...] = (32, 16)
+    head_hidden: tuple[int, ...] = seq((32, 16), 1, integer=True, nonempty=False)
     num_sensor_ids: int = num(256, 1, integer=True)
     use_sensor_embeddings: bool = flag(False)
     var_min: float = num(1e-4, 0.0, lo_open=True, finite=True)
@@ -95,15 +95,6 @@ class RangeFilterConfig(Checked):
     embedding_init_std: float = num(0.1, 0.0)
 
     def _check(self) -> None:
-        for name in ("conv_channels", "head_hidden"):
-            widths = getattr(self, name)
-            if not isinstance(widths, tuple) or not all(
-                    isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in widths):
-                raise ValueError(f"RangeFilterConfig.{name}={widths!r} is not allowed; allowed "
-                                 "a tuple of positive integers")
-        if not self.conv_channels:
-            raise ValueError(f"RangeFilterConfig.conv_channels={self.conv_channels!r} is not "
-                             "allowed; allowed a non-empty tuple")
         if not self.var_min < self.var_max:
             raise ValueError(f"RangeFilterConfig.var_min={self.var_min!r} is not allowed with "
                              f"var_max={self.var_max!r}; allowed var_min < var_max")
