@@ -11,7 +11,8 @@ Per wrapper the results are those of ``wrapper.step(actions)`` up to the float r
 the batched solves and network calls (``tests/test_lockstep.py``). Rounding can flip a
 discrete choice of a tracker (an association, a gate) later in an episode, after which the
 episodes part: a lockstep run is repeatable for the same batch, but it need not reproduce
-the unbatched run episode for episode.
+the unbatched run episode for episode. Replicas share their tracker's networks, so with online
+fine-tuning (``finetune_every``) every copy's steps train the one network the others use.
 """
 
 from __future__ import annotations
