@@ -340,9 +340,11 @@ class LocalizationWrapper(BaseParallelWrapper):
         else:
             raise ValueError(f"cannot replicate tracker {self.tracker!r}: give it a replica() "
                              "method or wrap it by name")
-        out = LocalizationWrapper(env, tracker, self.covariance_features,
-                                  self._seed if seed is ... else seed,
-                                  self.finetune_every, self.buffer.maxlen or 1, None, False)
+        out = LocalizationWrapper(env, tracker, covariance_features=self.covariance_features,
+                                  seed=self._seed if seed is ... else seed,
+                                  finetune_every=self.finetune_every,
+                                  buffer_size=self.buffer.maxlen or 1, range_bias=None,
+                                  loop_options=False)
         out.tracker_name, out.range_bias, out._named = (self.tracker_name, self.range_bias,
                                                         self._named)
         out.tracker_options = dict(self.tracker_options)

@@ -157,7 +157,8 @@ def test_config_validation(fields: dict[str, object]) -> None:
         ({"center": "median"}, ["RangeFilterConfig.center='median'", "'last', 'mean'"]),
         ({"var_min": 10.0, "var_max": 1.0},  # cross-field
          ["RangeFilterConfig.var_min=10.0", "var_max=1.0", "var_min < var_max"]),
-        ({"head_hidden": (32, 0)}, ["RangeFilterConfig.head_hidden=(32, 0)", "integers in [1, inf]"]),
+        ({"head_hidden": (32, 0)},
+         ["RangeFilterConfig.head_hidden=(32, 0)", "integers in [1, inf]"]),
         ({"conv_channels": ()}, ["RangeFilterConfig.conv_channels=()", "non-empty"]),
     ],
 )

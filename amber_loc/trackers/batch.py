@@ -133,8 +133,8 @@ def advance_pgo(members: Sequence[Member]) -> list[Estimate]:
     trackers = [m for m, _, _ in members]
     res = solve_members(trackers, problems, [None] * len(members), None)
     ms = {"problem": (t1 - t0) * 1e3, "solve": (time.perf_counter() - t1) * 1e3}
-    return [Estimate(f.time, r.copy(), *out, {"association": m.opt.association, "ms": ms,
-                                             "batched": len(members)})
+    return [Estimate(f.time, r.copy(), *out, {"association": m.opt.association,
+                                             "ms": dict(ms), "batched": len(members)})
             for (m, f, _), r, out in zip(members, refs, res)]
 
 
@@ -198,5 +198,5 @@ def _advance_anyamber(members: Sequence[Member]) -> list[Estimate]:
         t.timings = dict(clock.ms)
     info = {"association": first.opt.association, "stages": a.stages, "ms": dict(clock.ms),
             "batched": len(members)}
-    return [Estimate(f.time, r.copy(), out[0], out[1], out[2], dict(info))
+    return [Estimate(f.time, r.copy(), out[0], out[1], out[2], dict(info, ms=dict(clock.ms)))
             for (_, f, _), r, out in zip(members, refs, res)]
