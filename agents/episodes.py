@@ -16,7 +16,7 @@ from amber_env.swarm import SwarmEnv
 from amber_loc.lockstep import step_many
 from amber_loc.wrappers import LocalizationWrapper
 
-__all__ = ["EpisodeStats", "run_episode", "run_lockstep"]
+__all__ = ["EpisodeStats", "run_episode", "run_lockstep", "lockstep_copies"]
 
 
 class EpisodeStats:
