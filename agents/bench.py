@@ -73,8 +73,7 @@ def _systems(robots: int, tracker: str, scenario: str, envs: int
     plain = [swarm_v0.parallel_env(scenario, num_robots=robots) for _ in range(envs)]
     first = LocalizationWrapper(swarm_v0.parallel_env(scenario, num_robots=robots), name,
                                 seed=0, **kw)
-    wrapped = [first] + [first.replicate(swarm_v0.parallel_env(scenario, num_robots=robots),
-                                         seed=0) for _ in range(envs - 1)]
+    wrapped = [first] + [first.replicate() for _ in range(envs - 1)]
     return plain, wrapped
 
 

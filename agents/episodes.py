@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 
-from amber_env.swarm import SwarmEnv
 from amber_loc.lockstep import step_many
 from amber_loc.wrappers import LocalizationWrapper
 
@@ -59,8 +58,7 @@ def run_episode(runner: Any, env: LocalizationWrapper, seed: int,
 def lockstep_copies(env: LocalizationWrapper, copies: int) -> list[LocalizationWrapper]:
     """``env`` and ``copies - 1`` replicas of it, each around a fresh env of the same config
     (:meth:`~amber_loc.wrappers.LocalizationWrapper.replicate`: one model, batchable)."""
-    u = env.unwrapped
-    return [env] + [env.replicate(SwarmEnv(config=u.cfg)) for _ in range(copies - 1)]
+    return [env] + [env.replicate() for _ in range(copies - 1)]
 
 
 def run_lockstep(runner: Any, envs: list[LocalizationWrapper], seeds: list[int]

@@ -114,8 +114,7 @@ class SwarmVecEnv(VecEnv):
         model: their trackers step in one batch, :func:`amber_loc.lockstep.step_many`)."""
         if self.lockstep and isinstance(first, LocalizationWrapper) \
                 and isinstance(first.env, SwarmEnv):
-            cfg = first.unwrapped.cfg
-            return [first] + [first.replicate(SwarmEnv(config=cfg)) for _ in range(copies - 1)]
+            return [first] + [first.replicate() for _ in range(copies - 1)]
         return [first] + [self.make_env(self.robots) for _ in range(copies - 1)]
 
     @property

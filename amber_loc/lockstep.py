@@ -47,18 +47,18 @@ def step_many(wrappers: Sequence[LocalizationWrapper],
     if len({id(w) for w in wrappers}) != len(wrappers):
         raise ValueError("step_many got the same wrapper twice; each steps once per call")
     stepped = [w._env_step(a) for w, a in zip(wrappers, actions)]
-    inputs = [w._tracker_input() for w in wrappers]
+    sensed = [w._sense() for w in wrappers]
+    frames = [f for f, _ in sensed]
+    given = [w._given(t) for w, (_, t) in zip(wrappers, sensed)]
     groups: dict[Any, list[int]] = {}
     for k, w in enumerate(wrappers):
         key = batch_key(w.tracker)
         groups.setdefault(("alone", k) if key is None else key, []).append(k)
     ests: list[Any] = [None] * len(wrappers)
-    for ks in groups.values():
-        if len(ks) == 1:
-            ests[ks[0]] = wrappers[ks[0]].tracker.update(*inputs[ks[0]])
-            continue
-        batch = update_many([wrappers[k].tracker for k in ks], [inputs[k][0] for k in ks],
-                            [inputs[k][1] for k in ks])
+    for key, ks in groups.items():
+        trackers = [wrappers[k].tracker for k in ks]
+        batch = [trackers[0].update(frames[ks[0]], given[ks[0]])] if key[0] == "alone" \
+            else update_many(trackers, [frames[k] for k in ks], [given[k] for k in ks])
         for k, est in zip(ks, batch):
             ests[k] = est
-    return [w._finish_step(s, e) for w, s, e in zip(wrappers, stepped, ests)]
+    return [w._finish_step(s, e, t) for w, s, e, (_, t) in zip(wrappers, stepped, ests, sensed)]

@@ -321,17 +321,23 @@ class LocalizationWrapper(BaseParallelWrapper):
         self._seed = seed
         self._seed_rng = np.random.default_rng(seed)
         self.estimate: Estimate | None = None
-        self._truth: GroundTruth | None = None  # the truth of the frame being localized
         self.truth_observations: dict[str, np.ndarray] = {}
         self._spaces = self._build_spaces()
 
-    def replicate(self, env: Any, seed: Any = ...) -> LocalizationWrapper:
-        """A wrapper of ``env`` (an env built like this one's) with this wrapper's settings,
+    def replicate(self, env: Any = None, seed: Any = ...) -> LocalizationWrapper:
+        """A wrapper of ``env`` (an env built like this one's; default: a fresh ``SwarmEnv`` of
+        this one's config, where this wrapper sits right on one) with this wrapper's settings,
         seed (unless ``seed`` is given) and range bias, whose tracker is a fresh copy of this
         one sharing its networks (``tracker.replica()`` where the tracker has it, else the
         named tracker built again from :attr:`tracker_options`): the copies a lockstep batch
         advances together (:func:`~amber_loc.lockstep.step_many`). Online fine-tuning of a
         shared network reaches every copy."""
+        if env is None:
+            from amber_env.swarm import SwarmEnv
+            if not isinstance(self.env, SwarmEnv):
+                raise ValueError("replicate() builds a fresh SwarmEnv only for a wrapper right "
+                                 f"around one (this wraps {type(self.env).__name__}); pass env")
+            env = SwarmEnv(config=self.unwrapped.cfg)
         replica = getattr(self.tracker, "replica", None)
         if replica is not None:
             tracker = replica()
@@ -385,7 +391,8 @@ class LocalizationWrapper(BaseParallelWrapper):
 
     def step(self, actions: dict[str, Any]):
         stepped = self._env_step(actions)
-        return self._finish_step(stepped, self.tracker.update(*self._tracker_input()))
+        frame, truth = self._sense()
+        return self._finish_step(stepped, self.tracker.update(frame, self._given(truth)), truth)
 
     def _env_step(self, actions: dict[str, Any]) -> tuple:
         """The wrapped env's step (ground-truth observations kept), before the tracker."""
@@ -393,20 +400,24 @@ class LocalizationWrapper(BaseParallelWrapper):
         self.truth_observations = dict(stepped[0])
         return stepped
 
-    def _tracker_input(self) -> tuple[MeasurementFrame, GroundTruth | None]:
-        """This step's frame and, for trackers that take it, the truth (kept in the
-        fine-tuning buffer when ``finetune_every``)."""
+    def _sense(self) -> tuple[MeasurementFrame, GroundTruth]:
+        """This step's frame and truth (kept in the fine-tuning buffer when
+        ``finetune_every``)."""
         u = self.env.unwrapped
         frame, truth = u.measurements(), u.ground_truth()
         if self.finetune_every:
             self.buffer.append((frame, truth))
-        self._truth = truth
-        return frame, truth if self.needs_truth else None
+        return frame, truth
 
-    def _finish_step(self, stepped: tuple, est: Estimate):
-        """The step's results with observations rebuilt from the tracker's estimate ``est``."""
+    def _given(self, truth: GroundTruth) -> GroundTruth | None:
+        """What the tracker is given of ``truth``: all of it for the upper-bound trackers."""
+        return truth if self.needs_truth else None
+
+    def _finish_step(self, stepped: tuple, est: Estimate, truth: GroundTruth):
+        """The step's results with observations rebuilt from the tracker's estimate ``est``
+        (errors against ``truth``)."""
         obs, rew, term, trunc, infos = stepped
-        obs, err = self._from_estimate(est, list(obs))
+        obs, err = self._from_estimate(est, list(obs), truth)
         for a in infos:
             infos[a] = {**infos[a], "loc_error_m": err[a]}
         self._steps += 1
@@ -415,15 +426,14 @@ class LocalizationWrapper(BaseParallelWrapper):
 
     # ---- localization ---------------------------------------------------------------------
     def _localize(self, keys: list[str]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-        return self._from_estimate(self.tracker.update(*self._tracker_input()), keys)
+        frame, truth = self._sense()
+        return self._from_estimate(self.tracker.update(frame, self._given(truth)), keys, truth)
 
-    def _from_estimate(self, est: Estimate, keys: list[str]
+    def _from_estimate(self, est: Estimate, keys: list[str], truth: GroundTruth
                        ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
         """Observations of ``keys`` from the estimate ``est`` of this step, and every agent's
-        localization error."""
+        localization error against ``truth``."""
         u = self.env.unwrapped
-        truth = self._truth
-        assert truth is not None, "_tracker_input() first"
         self.estimate = est
         views = np.array([est.view_of(i) for i in range(u.cfg.num_robots)])
         belief = Belief(est.poses[views, :, :3], est.poses[views, :, 3], est.valid[views])

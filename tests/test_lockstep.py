@@ -55,6 +55,11 @@ def test_replicate_keeps_the_settings_and_shares_the_networks():
                                                                               True)
     assert copy.tracker_options == first.tracker_options
     assert copy.observation_space("robot_0") == first.observation_space("robot_0")
+    fresh = first.replicate()  # around a new SwarmEnv of the same config
+    assert fresh.env is not first.env and fresh.unwrapped.cfg == first.unwrapped.cfg
+    outer = LocalizationWrapper(copy, "oracle")  # not right around a SwarmEnv
+    with pytest.raises(ValueError, match="pass env"):
+        outer.replicate()
     oracle = LocalizationWrapper(_env(), "noisy-oracle", sigma_m=0.3).replicate(_env())
     assert oracle.tracker.sigma[0] == 0.3 and batch_key(oracle.tracker) is None
 
