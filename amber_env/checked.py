@@ -57,12 +57,9 @@ def seq(default: tuple, lo: float | None = None, hi: float | None = None, *,
 def _seq_item_ok(v: Any, rule: dict[str, Any]) -> bool:
     if rule["choices"] is not None:
         return v in rule["choices"]
-    kind = int if rule["integer"] else (int, float)
-    if isinstance(v, bool) or not isinstance(v, kind):
-        return False
-    if isinstance(v, float) and not math.isfinite(v):
-        return False
-    return (rule["lo"] is None or v >= rule["lo"]) and (rule["hi"] is None or v <= rule["hi"])
+    meta = {"lo": rule["lo"], "hi": rule["hi"], "lo_open": False, "hi_open": False,
+            "integer": rule["integer"], "finite": True}
+    return _num_ok(v, meta) and not _out_of_range(v, meta)
 
 
 def _seq_rule_text(rule: dict[str, Any]) -> str:
@@ -105,6 +102,24 @@ class Checked:
         """Cross-field checks of a section; overridden where needed."""
 
 
+def _num_ok(value: Any, meta: Any) -> bool:
+    """``value`` is of ``num``'s kind: an int (``integer``) or a number, never a bool."""
+    kind = int if meta.get("integer") else (int, float)
+    return not isinstance(value, bool) and isinstance(value, kind)
+
+
+def _out_of_range(value: Any, meta: Any) -> bool:
+    """A number outside ``num``'s range (``lo`` / ``hi``, open or closed) or not finite where
+    that is refused (``inf`` passes a range without ``hi`` unless ``finite``)."""
+    lo, hi = meta["lo"], meta["hi"]
+    # ints are finite (and math.isfinite overflows on ints beyond the float range)
+    nonfinite = isinstance(value, float) and not math.isfinite(value)
+    bad = nonfinite and (value != math.inf or meta.get("finite", False))
+    bad |= lo is not None and (value <= lo if meta["lo_open"] else value < lo)
+    bad |= hi is not None and (value >= hi if meta.get("hi_open", False) else value > hi)
+    return bool(bad)
+
+
 def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
     """Raise ``ValueError`` when ``value`` breaks the rules in ``f``'s metadata."""
     meta = f.metadata
@@ -118,19 +133,12 @@ def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
         raise ValueError(f"{owner}.{f.name}={value!r} must be a bool (true or false)")
     if "lo" not in meta or (value is None and meta.get("optional")):
         return
-    kind = int if meta.get("integer") else (int, float)
-    if isinstance(value, bool) or not isinstance(value, kind):
+    if not _num_ok(value, meta):
         none = "None or " if meta.get("optional") else ""
         raise ValueError(f"{owner}.{f.name}={value!r} must be {none}"
                          f"{'an integer' if meta.get('integer') else 'a number'}")
-    lo, hi = meta["lo"], meta["hi"]
-    # ints are finite (and math.isfinite overflows on ints beyond the float range)
-    nonfinite = isinstance(value, float) and not math.isfinite(value)
-    bad = nonfinite and (value != math.inf or meta.get("finite", False))
-    bad |= lo is not None and (value <= lo if meta["lo_open"] else value < lo)
-    hi_open = meta.get("hi_open", False)
-    bad |= hi is not None and (value >= hi if hi_open else value > hi)
-    if bad:
+    lo, hi, hi_open = meta["lo"], meta["hi"], meta.get("hi_open", False)
+    if _out_of_range(value, meta):
         left = "(" if meta["lo_open"] else "["
         right = "inf)" if hi is None and meta.get("finite") else \
             f"{hi if hi is not None else 'inf'}{')' if hi_open else ']'}"
