@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from amber_env import swarm_v0
+from amber_env.checked import check_int
 from amber_loc.wrappers import LocalizationWrapper
 
 __all__ = ["run_loop_bench"]
@@ -83,10 +84,8 @@ def run_loop_bench(robots: int = 8, tracker: str = "pgo", seconds: float | None 
     """Median env steps/s of the plain and the wrapped env(s); see the module docstring."""
     if seconds is not None and not seconds > 0:
         raise ValueError(f"seconds={seconds!r} must be > 0, or None for whole episodes")
-    if repeats < 1:
-        raise ValueError(f"repeats={repeats!r} must be >= 1")
-    if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
-        raise ValueError(f"envs={envs!r} must be an integer >= 1 (envs stepped side by side)")
+    check_int("repeats", repeats, 1, what="timed rounds per system")
+    check_int("envs", envs, 1, what="envs stepped side by side")
     import torch
     torch.set_num_threads(1)
     plain, wrapped = _systems(robots, tracker, scenario, envs)

@@ -98,14 +98,17 @@ class CurriculumCallback(BaseCallback):
 
 
 class ProgressCallback(BaseCallback):
-    """Training curve (``curve.csv``) and atomic checkpoints under ``out_dir``."""
+    """Training curve (``curve.csv``) and atomic checkpoints under ``out_dir``:
+    ``checkpoint.zip`` every ``checkpoint_every`` timesteps, each also kept as
+    ``checkpoint_<timesteps>.zip`` with ``keep``."""
 
     FIELDS = ("timesteps", "wall_s", "ep_return", "success_rate", "loc_rmse_m", "robots")
 
     def __init__(self, out_dir: str | Path, checkpoint_every: int = 0, window: int = 50,
-                 verbose: int = 0) -> None:
+                 verbose: int = 0, keep: bool = False) -> None:
         super().__init__(verbose)
         self.out_dir, self.checkpoint_every = Path(out_dir), checkpoint_every
+        self.keep = keep
         self.returns: deque[float] = deque(maxlen=window)
         self.success: deque[bool] = deque(maxlen=window)
         self.loc_sq: list[float] = []
@@ -129,6 +132,8 @@ class ProgressCallback(BaseCallback):
             self.loc_sq.append(float(np.mean(np.square(errs))))
         if self.checkpoint_every and self.num_timesteps >= self._next_ckpt:
             atomic_save(self.model, self.out_dir / "checkpoint.zip")
+            if self.keep:
+                atomic_save(self.model, self.out_dir / f"checkpoint_{self.num_timesteps}.zip")
             self._next_ckpt += self.checkpoint_every
         return True
 

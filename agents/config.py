@@ -50,7 +50,10 @@ class TrainConfig(Checked):
     ``dagger_epochs`` passes over the aggregated data at ``dagger_learning_rate``
     (:mod:`agents.dagger`). ``lockstep`` steps the vec env's copies with their trackers in
     one batch (:class:`~agents.vec_env.SwarmVecEnv`; faster with a tracker in the loop, the
-    same transitions up to float rounding).
+    same transitions up to float rounding). Every ``checkpoint_every`` timesteps the policy
+    is saved atomically as ``checkpoint.zip`` in the run's directory; ``keep_checkpoints``
+    keeps each one as ``checkpoint_<timesteps>.zip`` as well (to evaluate the policy against
+    training time: ``curve.csv`` has the wall time of every rollout).
     """
 
     name: str = "run"
@@ -81,6 +84,7 @@ class TrainConfig(Checked):
     curriculum_threshold: float = num(0.8, 0.0, 1.0)
     curriculum_window: int = num(20, 1, integer=True)
     checkpoint_every: int = num(100_000, 1, integer=True)
+    keep_checkpoints: bool = flag(False)
     out_dir: str = "out/train"
     save_path: str | None = None
     init_policy: str | None = None

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from amber_env import swarm_v0
+from amber_env.checked import check_int
 from amber_env.config import TaskConfig
 from amber_loc.wrappers import LocalizationWrapper
 
@@ -284,13 +285,11 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
     ``lockstep``: episodes each process runs side by side, trackers batched (module doc)."""
     import torch
     torch.set_num_threads(1)
-    if episodes < 1:
-        raise ValueError(f"episodes={episodes!r} must be >= 1")
+    check_int("episodes", episodes, 1, what="episodes per tracker and robot count")
     for name, value, what in (("workers", workers, "processes for the episodes; 1 runs them "
                                "in this process"), ("lockstep", lockstep, "episodes run side "
                                                     "by side per process; 1 runs them one by one")):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name}={value!r} must be an integer >= 1 ({what})")
+        check_int(name, value, 1, what=what)
     if not trackers:
         raise ValueError("trackers must name at least one tracker")
     runner = load_policy(policy)

@@ -130,7 +130,8 @@ def train(cfg: TrainConfig, verbose: int = 1) -> TrainResult:
     bc = clone(model, cfg, make_env_fn(cfg)) if cfg.bc_episodes else None
     dag = dagger(model, cfg, make_env_fn(cfg), verbose) if cfg.dagger_rounds else None
     model.set_logger(_logger(run_dir))
-    progress = ProgressCallback(run_dir, cfg.checkpoint_every, verbose=verbose)
+    progress = ProgressCallback(run_dir, cfg.checkpoint_every, verbose=verbose,
+                                keep=cfg.keep_checkpoints)
     curriculum = CurriculumCallback(cfg.robots, cfg.curriculum_threshold,
                                     cfg.curriculum_window, verbose=verbose)
     warmup = CriticWarmupCallback(cfg.critic_warmup, verbose=verbose)

@@ -35,6 +35,7 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from amber_env.belief import NEIGHBOUR_FEATURES
+from amber_env.checked import check_flag
 from amber_env.swarm import SwarmEnv
 from amber_env.tasks.base import EXTRA, ODOM, OWN, TARGET
 from amber_loc.lockstep import step_many
@@ -71,8 +72,7 @@ class SwarmVecEnv(VecEnv):
 
     def __init__(self, make_env: Callable[[int], Any], slots: int, robots: int, k_max: int,
                  cov: bool = False, lockstep: bool = False) -> None:
-        if not isinstance(lockstep, bool):
-            raise TypeError(f"lockstep={lockstep!r} must be True or False")
+        check_flag("lockstep", lockstep, error=TypeError)
         self.make_env, self.k_max, self.cov, self.lockstep = make_env, k_max, cov, lockstep
         probe = make_env(robots)
         a0 = probe.possible_agents[0]

@@ -10,6 +10,13 @@ naming ``Class.field=value`` and what is allowed) and then calls its own ``_chec
 cross-field rules. Every configuration dataclass of the project uses this one mechanism
 (``amber_env.config``, the training configs, the tracker options, the network, solver and
 data configs of ``amber_loc`` and ``agents.config.TrainConfig``).
+
+Plain function and constructor arguments are checked by the same rules:
+``check_int(name, value, lo, hi, optional=..., what=...)`` (an int, never a bool, in the
+inclusive range ``[lo, hi]``; ``None`` too with ``optional``) raises ``ValueError`` such as
+``workers=0 must be an integer >= 1 (processes that run the episodes)`` and
+``check_flag(name, value, what=..., error=...)`` refuses anything but a bool (``ValueError``
+unless ``error`` names another exception class, e.g. ``TypeError``); both return the value.
 """
 
 from __future__ import annotations
@@ -17,9 +24,9 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import field
-from typing import Any
+from typing import Any, Literal, overload
 
-__all__ = ["num", "flag", "choice", "seq", "Checked", "check_field"]
+__all__ = ["num", "flag", "choice", "seq", "Checked", "check_field", "check_int", "check_flag"]
 
 
 def num(default: Any, lo: float | None = None,
@@ -145,3 +152,44 @@ def check_field(owner: str, f: dataclasses.Field, value: Any) -> None:
         none = "None or " if meta.get("optional") else ""
         raise ValueError(f"{owner}.{f.name}={value!r} is out of range; allowed {none}{left}"
                          f"{lo if lo is not None else '-inf'}, {right}")
+
+
+def _int_range_text(lo: int | None, hi: int | None) -> str:
+    """`` in [lo, hi]`` / `` >= lo`` / `` <= hi`` / nothing, for :func:`check_int`'s error."""
+    if lo is not None and hi is not None:
+        return f" in [{lo}, {hi}]"
+    if lo is not None:
+        return f" >= {lo}"
+    return "" if hi is None else f" <= {hi}"
+
+
+@overload
+def check_int(name: str, value: Any, lo: int | None = None, hi: int | None = None, *,
+              optional: Literal[False] = False, what: str = "") -> int: ...
+@overload
+def check_int(name: str, value: Any, lo: int | None = None, hi: int | None = None, *,
+              optional: bool, what: str = "") -> int | None: ...
+def check_int(name: str, value: Any, lo: int | None = None, hi: int | None = None, *,
+              optional: bool = False, what: str = "") -> int | None:
+    """``value`` when it is an int (not a bool) in ``[lo, hi]`` (a missing bound: unbounded
+    that side) or, with ``optional``, ``None``; else ``ValueError`` naming ``name``, the value
+    and what is allowed, ``what`` (the argument's meaning) in parentheses."""
+    if value is None and optional:
+        return None
+    meta = {"lo": lo, "hi": hi, "lo_open": False, "integer": True}
+    if not _num_ok(value, meta) or _out_of_range(value, meta):
+        none = "None or " if optional else ""
+        note = f" ({what})" if what else ""
+        raise ValueError(f"{name}={value!r} must be {none}an integer"
+                         f"{_int_range_text(lo, hi)}{note}")
+    return value
+
+
+def check_flag(name: str, value: Any, what: str = "", *,
+               error: type[Exception] = ValueError) -> bool:
+    """``value`` when it is a bool (not 0 / 1, not ``"yes"``); else ``error`` (default
+    ``ValueError``) naming ``name`` and the value, ``what`` in parentheses."""
+    if not isinstance(value, bool):
+        note = f" ({what})" if what else ""
+        raise error(f"{name}={value!r} must be a bool (True or False){note}")
+    return value

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from amber_env.atomic import atomic_write_text, write_json
+from amber_env.checked import check_flag, check_int
 from amber_loc.data.corpus import (
     CorpusConfig,
     generate_corpus,
@@ -95,13 +96,6 @@ def parse_count(value: Any, field: str) -> tuple[int, int]:
         raise ValueError(f"{field}={value!r} must be a robot count n or a range 'lo-hi' with "
                          f"1 <= lo <= hi <= {MAX_COUNT}")
     return int(pair[0]), int(pair[1])
-
-
-def _positive_int(value: Any, field: str, allow_none: bool = False) -> None:
-    if value is None and allow_none:
-        return
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{field}={value!r} must be a positive integer")
 
 
 def corpus_config(kind: str, lo: int, hi: int, scenes: int | None = None,
@@ -280,9 +274,7 @@ def main(out: str | Path = "out/fig8", counts: Sequence[Any] = DEFAULT_COUNTS,
         raise ValueError(f"test_counts={test_counts!r} must be a non-empty list of counts")
     tests: list[int] = []
     for i, n in enumerate(test_counts):
-        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_COUNT:
-            raise ValueError(f"test_counts[{i}]={n!r} must be an integer in [1, {MAX_COUNT}]")
-        tests.append(n)
+        tests.append(check_int(f"test_counts[{i}]", n, 1, MAX_COUNT))
     if len(set(tests)) != len(tests):
         raise ValueError(f"test_counts={test_counts!r} lists a count twice")
     for name, v, none_ok in (("egat_steps", egat_steps, False), ("chunk_steps", chunk_steps,
@@ -291,11 +283,9 @@ def main(out: str | Path = "out/fig8", counts: Sequence[Any] = DEFAULT_COUNTS,
                              ("frames", frames, True), ("test_scenes", test_scenes, True),
                              ("test_frames", test_frames, True),
                              ("test_stride", test_stride, False), ("workers", workers, False)):
-        _positive_int(v, name, none_ok)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed={seed!r} must be an integer >= 0")
-    if not isinstance(pgo, bool):
-        raise ValueError(f"pgo={pgo!r} must be true or false")
+        check_int(name, v, 1, optional=none_ok)
+    check_int("seed", seed, 0)
+    check_flag("pgo", pgo)
     if egat_minutes is not None and (isinstance(egat_minutes, bool)
                                      or not isinstance(egat_minutes, (int, float))
                                      or not egat_minutes > 0):

@@ -66,6 +66,7 @@ import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from amber_env.belief import Belief, neighbour_order
+from amber_env.checked import check_flag, check_int
 from amber_env.config import EnvConfig
 from amber_env.measurements import GroundTruth, MeasurementFrame
 
@@ -287,8 +288,9 @@ class LocalizationWrapper(BaseParallelWrapper):
                  **tracker_kwargs: Any) -> None:
         super().__init__(env)
         _check_range_bias(range_bias)
-        if not isinstance(loop_options, bool):
-            raise TypeError(f"loop_options={loop_options!r} must be True or False")
+        check_flag("loop_options", loop_options, error=TypeError)
+        check_int("finetune_every", finetune_every, 0, what="steps between fine-tunings; 0: never")
+        check_int("buffer_size", buffer_size, 1, what="(frame, truth) pairs kept for fine-tuning")
         self.range_bias: float | None = None
         self._named = isinstance(tracker, str)
         if isinstance(tracker, str):
@@ -308,10 +310,6 @@ class LocalizationWrapper(BaseParallelWrapper):
             self.tracker_name = str(getattr(tracker, "name", type(tracker).__name__))
             self.tracker = tracker
             self.tracker_options = {}
-        if not isinstance(finetune_every, int) or finetune_every < 0:
-            raise ValueError(f"finetune_every={finetune_every!r} must be an int >= 0")
-        if not isinstance(buffer_size, int) or buffer_size < 1:
-            raise ValueError(f"buffer_size={buffer_size!r} must be an int >= 1")
         self.covariance_features = bool(covariance_features)
         self.finetune_every = finetune_every
         self.buffer: deque[tuple[MeasurementFrame, GroundTruth]] = deque(maxlen=buffer_size)

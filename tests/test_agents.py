@@ -408,6 +408,27 @@ def test_train_with_validation_saves_best_and_last(tmp_path):
     assert again["success_rate"] == best["success_rate"]
 
 
+def test_keep_checkpoints_saves_each_one(tmp_path):
+    """``keep_checkpoints``: every checkpoint also as ``checkpoint_<timesteps>.zip``, the
+    last of them the policy in ``checkpoint.zip``; training went on between them."""
+    cfg = _tiny(tmp_path, total_timesteps=1024, checkpoint_every=512, keep_checkpoints=True)
+    train(cfg, verbose=0)
+    run = tmp_path / cfg.name
+    kept = sorted(run.glob("checkpoint_*.zip"), key=lambda f: int(f.stem.split("_")[1]))
+    steps = [int(f.stem.split("_")[1]) for f in kept]
+    assert len(kept) == 2 and 512 <= steps[0] < steps[1] == 1024
+
+    def weights(path):
+        return PPO.load(path, device="cpu").policy.state_dict()
+    first, last, latest = weights(kept[0]), weights(kept[1]), weights(run / "checkpoint.zip")
+    assert all(torch.equal(latest[k], last[k]) for k in latest)
+    assert not all(torch.equal(first[k], last[k]) for k in first)
+    off = _tiny(tmp_path / "off", total_timesteps=512, checkpoint_every=256)
+    train(off, verbose=0)
+    assert not list((tmp_path / "off" / off.name).glob("checkpoint_*.zip"))
+    assert (tmp_path / "off" / off.name / "checkpoint.zip").exists()
+
+
 def test_behaviour_cloning_fits_the_scripted_controller(tmp_path):
     """``bc_episodes``: the cloned policy's deterministic actions are much closer to the
     scripted controller's on episodes it did not see (another seed) than the fresh policy's."""

@@ -65,7 +65,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from amber_env.atomic import write_json
-from amber_env.checked import Checked, flag, num
+from amber_env.checked import Checked, check_int, flag, num
 from amber_env.config import from_dict
 
 from .generator import GeneratorConfig, describe, random_scene, scene_rng, trajectory_seed
@@ -280,8 +280,7 @@ def generate_corpus(config: CorpusConfig, out_dir: str | os.PathLike, workers: i
                     progress: bool = True) -> Path:
     """Write the corpus of ``config`` into ``out_dir`` (resumable; see the module docstring)
     with ``workers`` processes and a progress bar; returns the manifest path."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers={workers!r} must be a positive integer")
+    check_int("workers", workers, 1, what="processes that write the shards")
     out = Path(out_dir)
     shard_dir = out / SHARD_DIR
     shard_dir.mkdir(parents=True, exist_ok=True)
@@ -392,8 +391,7 @@ class WindowDataset(Dataset):
                  cache: int = 4) -> None:
         stride = window if stride is None else stride
         for name, v in (("window", window), ("stride", stride), ("cache", cache)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"WindowDataset {name}={v!r} must be a positive integer")
+            check_int(f"WindowDataset {name}", v, 1)
         self.dir = Path(corpus_dir)
         self.manifest = read_manifest(self.dir)
         self.window, self.stride, self.cache_size = window, stride, cache

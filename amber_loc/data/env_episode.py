@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import Any
 
 from amber_env import swarm_v0
+from amber_env.checked import check_int
 from amber_env.scripted import scripted_actions
 
 from .sequence import Sequence
@@ -30,12 +31,9 @@ def env_episode(scenario: str, robots: int, seed: int, frames: int | None = None
     """``frames`` steps (default: the scenario's ``max_steps``) of ``scenario`` with ``robots``
     robots driven by the scripted controller on ground truth, seeded by ``seed``; extra
     keyword arguments go to ``swarm_v0.parallel_env``."""
-    for field, value, lo in (("robots", robots, 1), ("seed", seed, 0), ("frames", frames, 2)):
-        if value is None and field == "frames":
-            continue
-        if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-            raise ValueError(f"env_episode: {field}={value!r}; expected an integer >= {lo}"
-                             + (" or None" if field == "frames" else ""))
+    check_int("robots", robots, 1)
+    check_int("seed", seed, 0)
+    check_int("frames", frames, 2, optional=True, what="None: the scenario's max_steps")
     env = swarm_v0.parallel_env(scenario, num_robots=robots, **env_kwargs)
     if frames is not None and frames > env.cfg.max_steps:
         raise ValueError(f"env_episode: frames={frames} exceeds the scenario's max_steps="

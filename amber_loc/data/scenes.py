@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, check_int, num
 from amber_env.config import EnvConfig, from_dict, load_config
 from amber_env.swarm import SwarmEnv, anchor_positions
 
@@ -259,10 +259,8 @@ def rollout(scene: SceneConfig, seed: int, frames: int, name: str | None = None,
             meta: Mapping[str, Any] | None = None, warmup: bool = True) -> Rollout:
     """Simulate ``frames`` frames of ``scene`` tracking its trajectory (deterministic in
     ``seed``); see the module docstring."""
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
-        raise ValueError(f"frames={frames!r} must be a positive integer")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed={seed!r} must be a non-negative integer")
+    check_int("frames", frames, 1)
+    check_int("seed", seed, 0)
     cap = _warmup_cap(scene.env) if warmup else 0
     cfg = _runtime_config(scene.env, frames, cap)
     env = SwarmEnv(config=cfg)

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, check_int, num
 from amber_env.geometry import wrap_angle
 
 from .matcher import Matcher
@@ -180,8 +180,7 @@ class JointMatcher(Matcher):
     """
 
     def __init__(self, base: Matcher, refine: JointRefine | None = None, passes: int = 1) -> None:
-        if isinstance(passes, bool) or not isinstance(passes, int) or not 1 <= passes <= 5:
-            raise ValueError(f"passes={passes!r} is not allowed; allowed: integers 1..5")
+        check_int("passes", passes, 1, 5, what="correction + re-association rounds")
         self.base, self.refine, self.passes = base, refine or JointRefine(), passes
 
     def __repr__(self) -> str:

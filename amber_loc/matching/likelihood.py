@@ -45,7 +45,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.special import expit, ndtr
 
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, check_flag, check_int, num
 from amber_env.geometry import wrap_angle
 from amber_loc.problem import to_reference
 
@@ -117,10 +117,8 @@ class LikelihoodMatcher(Matcher):
     def __init__(self, camera: CameraModel | None = None, planar: bool = True, refine: int = 2,
                  default_sigmas: tuple[float, float, float] = (0.1, 0.025, float(np.radians(1)))
                  ) -> None:
-        if not isinstance(planar, bool):
-            raise TypeError(f"planar={planar!r} must be a bool")
-        if isinstance(refine, bool) or not isinstance(refine, int) or not 0 <= refine <= 10:
-            raise ValueError(f"refine={refine!r} is not allowed; allowed: integers 0..10")
+        check_flag("planar", planar, error=TypeError)
+        check_int("refine", refine, 0, 10, what="passes of the observer's pose correction")
         self.camera = camera or CameraModel()
         self.planar, self.refine = planar, refine
         ps, zs, ys = (float(s) for s in default_sigmas)

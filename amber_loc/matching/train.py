@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from amber_env.atomic import atomic_write
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, check_int, num
 from amber_loc.nn.matching import CHECKPOINT_VERSION, MatchingConfig, MatchingNetwork
 from amber_loc.train.optim import clipped_step
 
@@ -223,8 +223,7 @@ def finetune_matcher(net: MatchingNetwork, seqs: list, steps: int = 100, lr: flo
     association) by the match loss, every strategy of the net's window; keeps the threshold.
     Returns ``{"loss_first", "loss_last", "steps", "items"}`` (``steps = 0``: nothing to learn
     from, e.g. no detection in the trajectories)."""
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"steps={steps!r} must be an int >= 0")
+    check_int("steps", steps, 0)
     rng = np.random.default_rng(seed)
     ds = MatchDataset(R_MAX, K_MAX)
     for seq in seqs:

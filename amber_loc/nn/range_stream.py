@@ -26,6 +26,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from amber_env.checked import check_int
 from amber_env.measurements import MeasurementFrame
 from amber_loc.data.sequence import Sequence
 
@@ -64,8 +65,7 @@ class RangeStream:
     def __init__(self, model: RangeFilter, window: int = 50, mode: Mode = "incremental") -> None:
         if not isinstance(model, RangeFilter):
             raise TypeError(f"model must be a RangeFilter, got {type(model).__name__}")
-        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-            raise ValueError(f"window={window!r} must be a positive integer")
+        check_int("window", window, 1, what="frames kept per slot")
         if mode not in ("incremental", "window"):
             raise ValueError(f"mode={mode!r}; allowed: 'incremental', 'window'")
         self.model, self.window, self.mode = model, window, mode

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from amber_env.checked import check_int
 from amber_loc.data.corpus import read_manifest
 from amber_loc.data.sequence import Sequence
 from amber_loc.nn.range_filter import RangeFilter, range_nll
@@ -194,8 +195,7 @@ def finetune_range_filter(model: RangeFilter, seq: Sequence, steps: int = 200,
     Raises:
         ValueError: bad steps / lr, or the sequence holds no valid range.
     """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"steps={steps!r} must be a non-negative integer")
+    check_int("steps", steps, 0)
     if not lr > 0:
         raise ValueError(f"lr={lr!r} must be > 0")
     m = copy.deepcopy(model) if copy_model else model
