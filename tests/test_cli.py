@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from amber.cli import main as cli_main
@@ -95,6 +96,21 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     assert np.isclose(whole, np.sqrt(np.mean(np.square(cut["rmse_m"]))), rtol=1e-9)
     both = _load("extra_trajectories").main(scenes="square", count=2, frames=6, variants="pgo")
     assert held[0]["rmse_m"] == both[0]["rmse_m"][1:]  # skip 1 = the second of two
+    fails = _load("formation_failures")
+    res = fails.main(episodes=2, robots=3, max_steps=10, json_path=str(tmp_path / "ff.json"))
+    assert [r["seed"] for r in res["episodes"]] == [1000, 1001]
+    assert all(r["mean_floor_m"] >= 0.0 and r["max_floor_m"] >= r["mean_floor_m"] - 1e-12
+               for r in res["episodes"])
+    assert json.loads((tmp_path / "ff.json").read_text())["summary"] == res["summary"]
+    rows = [{"success": True, "mean_floor_m": 0.0, "max_floor_m": 0.0},
+            {"success": False, "mean_floor_m": 0.1, "max_floor_m": 0.3},
+            {"success": False, "mean_floor_m": 0.4, "max_floor_m": 0.9},
+            {"success": False, "mean_floor_m": 0.0, "max_floor_m": 0.0}]
+    s = fails.summarize(rows, tolerance=0.3)
+    assert (s["success_rate"], s["blocked"], s["unwinnable"]) == (0.25, 0.5, 0.25)
+    assert (s["failures"], s["failures_blocked"], s["failures_unwinnable"]) == (3, 2, 1)
+    with pytest.raises(ValueError, match="formation task"):
+        fails.main(episodes=1, scenario="open_field", max_steps=2)
     diag = _load("association_diagnostics")
     rows = diag.main(study="start", scene="lab-los", count=0, frames=6, truth_frames="2")
     assert [r["variant"] for r in rows] == ["truth-first-2", "oracle-start"]
