@@ -502,3 +502,18 @@ def test_cli_train_set_overrides_fields_and_one_env_key(tmp_path):
     assert cli_main(["train", "--config", "tiny", "--set", "bogus=1"]) == 2
     assert cli_main(["train", "--config", "tiny", "--set", "no-equals-sign"]) == 2
     assert cli_main(["train", "--config", "tiny", "--set", "env.max_steps.x=1"]) == 2
+
+
+def test_every_shipped_policy_loads_with_its_sidecar():
+    """Each ``agents/checkpoints/*.zip`` has a ``.json`` sidecar whose config names only
+    TrainConfig fields, and its policy takes the observation that config gives."""
+    shipped = sorted((CONFIG_DIR.parents[1] / "agents" / "checkpoints").glob("*.zip"))
+    assert len(shipped) >= 9 and any(p.stem == "formation_oracle_1200k" for p in shipped)
+    fields = set(TrainConfig.__dataclass_fields__)
+    for path in shipped:
+        meta = json.loads(path.with_suffix(".json").read_text())
+        assert set(meta["config"]) <= fields, path.name
+        cfg = TrainConfig(**{**meta["config"], "robots": tuple(meta["config"]["robots"])})
+        model = PPO.load(path, device="cpu")
+        assert model.observation_space.shape == (obs_dim(cfg.neighbours,
+                                                         cfg.covariance_features),), path.name
