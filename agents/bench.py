@@ -32,6 +32,8 @@ from amber_env import swarm_v0
 from amber_env.checked import check_int
 from amber_loc.wrappers import LocalizationWrapper
 
+from .episodes import lockstep_copies
+
 __all__ = ["run_loop_bench"]
 
 TARGET_ENV_STEPS = 1500.0
@@ -74,8 +76,7 @@ def _systems(robots: int, tracker: str, scenario: str, envs: int
     plain = [swarm_v0.parallel_env(scenario, num_robots=robots) for _ in range(envs)]
     first = LocalizationWrapper(swarm_v0.parallel_env(scenario, num_robots=robots), name,
                                 seed=0, **kw)
-    wrapped = [first] + [first.replicate() for _ in range(envs - 1)]
-    return plain, wrapped
+    return plain, lockstep_copies(first, envs)
 
 
 def run_loop_bench(robots: int = 8, tracker: str = "pgo", seconds: float | None = None,

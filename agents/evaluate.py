@@ -286,10 +286,10 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
     import torch
     torch.set_num_threads(1)
     check_int("episodes", episodes, 1, what="episodes per tracker and robot count")
-    for name, value, what in (("workers", workers, "processes for the episodes; 1 runs them "
-                               "in this process"), ("lockstep", lockstep, "episodes run side "
-                                                    "by side per process; 1 runs them one by one")):
-        check_int(name, value, 1, what=what)
+    check_int("workers", workers, 1, what="processes for the episodes; 1 runs them in this "
+              "process")
+    check_int("lockstep", lockstep, 1, what="episodes run side by side per process; 1 runs "
+              "them one by one")
     if not trackers:
         raise ValueError("trackers must name at least one tracker")
     runner = load_policy(policy)

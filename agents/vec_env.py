@@ -41,6 +41,8 @@ from amber_env.tasks.base import EXTRA, ODOM, OWN, TARGET
 from amber_loc.lockstep import step_many
 from amber_loc.wrappers import LocalizationWrapper
 
+from .episodes import lockstep_copies
+
 __all__ = ["SwarmVecEnv", "pad_observations", "BASE_DIM", "obs_dim"]
 
 BASE_DIM = OWN + ODOM + TARGET + EXTRA
@@ -114,7 +116,7 @@ class SwarmVecEnv(VecEnv):
         model: their trackers step in one batch, :func:`amber_loc.lockstep.step_many`)."""
         if self.lockstep and isinstance(first, LocalizationWrapper) \
                 and isinstance(first.env, SwarmEnv):
-            return [first] + [first.replicate() for _ in range(copies - 1)]
+            return lockstep_copies(first, copies)
         return [first] + [self.make_env(self.robots) for _ in range(copies - 1)]
 
     @property

@@ -389,8 +389,7 @@ class LocalizationWrapper(BaseParallelWrapper):
 
     def step(self, actions: dict[str, Any]):
         stepped = self._env_step(actions)
-        frame, truth = self._sense()
-        return self._finish_step(stepped, self.tracker.update(frame, self._given(truth)), truth)
+        return self._finish_step(stepped, *self._track())
 
     def _env_step(self, actions: dict[str, Any]) -> tuple:
         """The wrapped env's step (ground-truth observations kept), before the tracker."""
@@ -423,9 +422,15 @@ class LocalizationWrapper(BaseParallelWrapper):
         return obs, rew, term, trunc, infos
 
     # ---- localization ---------------------------------------------------------------------
-    def _localize(self, keys: list[str]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    def _track(self) -> tuple[Estimate, GroundTruth]:
+        """This step's estimate by the tracker alone, and the truth it is judged against
+        (:func:`~amber_loc.lockstep.step_many` does the same for a batch of wrappers)."""
         frame, truth = self._sense()
-        return self._from_estimate(self.tracker.update(frame, self._given(truth)), keys, truth)
+        return self.tracker.update(frame, self._given(truth)), truth
+
+    def _localize(self, keys: list[str]) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        est, truth = self._track()
+        return self._from_estimate(est, keys, truth)
 
     def _from_estimate(self, est: Estimate, keys: list[str], truth: GroundTruth
                        ) -> tuple[dict[str, np.ndarray], dict[str, float]]:

@@ -25,9 +25,10 @@ import numpy as np
 from amber_env.atomic import write_json
 
 
-def slot_floor(env: Any) -> np.ndarray:
-    """(N-1,) per follower: how deep its slot lies inside a box or wall inflated by the robot
-    radius (m; 0 when a robot could stand on it), for the env's current state."""
+def slot_floor(env: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Per follower (N-1,), for the env's current state: how deep its slot lies inside a box
+    or wall inflated by the robot radius (m; 0 when a robot could stand on it), and its
+    distance to the slot (the task's slot error)."""
     u = env.unwrapped
     state = u.world.state()
     slots = u.task.slot_world(state.position, state.yaw)[1:]
@@ -42,20 +43,17 @@ def slot_floor(env: Any) -> np.ndarray:
         signed = np.hypot(np.maximum(q[..., 0], 0.0), np.maximum(q[..., 1], 0.0)) \
             + np.minimum(q.max(-1), 0.0)
         pen = (r - signed).max(1)
-    return np.maximum(np.maximum(pen, wall), 0.0)
+    err = np.linalg.norm(state.position[1:, :2] - slots, axis=1)
+    return np.maximum(np.maximum(pen, wall), 0.0), err
 
 
 def run(runner: Any, env: Any, seed: int) -> dict[str, Any]:
-    """One episode from ``reset(seed=seed)``: success, final mean slot error and floor."""
-    obs, _ = env.reset(seed=seed)
-    k = env.unwrapped.k
-    info: dict[str, Any] = {}
-    while env.agents:
-        obs, _, _, _, infos = env.step(runner.act(obs, k))
-        info = next(iter(infos.values()), {})
-    floor = slot_floor(env)
-    err = float(info.get(env.unwrapped.task.metric, np.nan))
-    return {"seed": seed, "success": bool(info.get("success", False)), "mean_error_m": err,
+    """One episode from ``reset(seed=seed)`` (:func:`agents.episodes.run_episode`): success,
+    the final mean slot error and floor."""
+    from agents.episodes import run_episode
+    success = run_episode(runner, env, seed)["success"]
+    floor, err = slot_floor(env)
+    return {"seed": seed, "success": bool(success), "mean_error_m": float(err.mean()),
             "mean_floor_m": float(floor.mean()), "max_floor_m": float(floor.max())}
 
 
