@@ -112,7 +112,8 @@ def add_agent_commands(sub: Any, bench_sub: Any) -> None:
     t.set_defaults(func=_cmd_train)
     e = sub.add_parser("evaluate", help="task success per tracker with 95%% CIs (JSON out)")
     e.add_argument("--policy", default=None,
-                   help="SB3 zip or 'scripted' (default: the shipped policy)")
+                   help="SB3 zip, 'scripted' or 'scripted:escape=RAD' (default: the shipped "
+                        "policy)")
     e.add_argument("--trackers", default="oracle,noisy-oracle,ekf,pgo")
     e.add_argument("--episodes", type=int, default=20)
     e.add_argument("--robots", default=None, help="comma list (default: 4)")

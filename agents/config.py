@@ -43,17 +43,17 @@ class TrainConfig(Checked):
     update, that many passes of the same fit on the rollout's own observations, Adam at
     ``guide_learning_rate`` (:class:`~agents.bc.GuideCallback`). ``dagger_rounds`` > 0
     trains the policy by privileged imitation with the tracker in the loop before PPO: the
-    policy acts on its estimates and ``dagger_teacher`` (an SB3 zip or ``"scripted"``),
-    acting on the simulator's truth (``dagger_teacher_view: truth``) or on the same
-    estimates (``estimate``), labels its states; ``dagger_episodes`` episodes per round
-    and robot count, teacher-driven steps with probability ``dagger_beta ** round``,
-    ``dagger_epochs`` passes over the aggregated data at ``dagger_learning_rate``
-    (:mod:`agents.dagger`). ``lockstep`` steps the vec env's copies with their trackers in
-    one batch (:class:`~agents.vec_env.SwarmVecEnv`; faster with a tracker in the loop, the
-    same transitions up to float rounding). Every ``checkpoint_every`` timesteps the policy
-    is saved atomically as ``checkpoint.zip`` in the run's directory; ``keep_checkpoints``
-    keeps each one as ``checkpoint_<timesteps>.zip`` as well (to evaluate the policy against
-    training time: ``curve.csv`` has the wall time of every rollout).
+    policy acts on its estimates and ``dagger_teacher`` (an SB3 zip, ``"scripted"`` or
+    ``"scripted:escape=RAD"``), acting on the simulator's truth (``dagger_teacher_view:
+    truth``) or on the same estimates (``estimate``), labels its states; ``dagger_episodes``
+    episodes per round and robot count, teacher-driven steps with probability
+    ``dagger_beta ** round``, ``dagger_epochs`` passes over the aggregated data at
+    ``dagger_learning_rate`` (:mod:`agents.dagger`). ``lockstep`` steps the vec env's copies
+    with their trackers in one batch (:class:`~agents.vec_env.SwarmVecEnv`; faster with a
+    tracker in the loop, the same transitions up to float rounding). Every ``checkpoint_every``
+    timesteps the policy is saved atomically as ``checkpoint.zip`` in the run's directory;
+    ``keep_checkpoints`` keeps each one as ``checkpoint_<timesteps>.zip`` as well (to evaluate
+    the policy against training time: ``curve.csv`` has the wall time of every rollout).
     """
 
     name: str = "run"
@@ -121,10 +121,11 @@ class TrainConfig(Checked):
         if self.dagger_rounds and not self.dagger_teacher:
             raise ValueError(f"TrainConfig.dagger_rounds={self.dagger_rounds!r} needs "
                              "dagger_teacher: an SB3 zip or 'scripted'")
-        if self.dagger_teacher not in (None, "scripted") \
-                and not str(self.dagger_teacher).endswith(".zip"):
+        if self.dagger_teacher is not None and str(self.dagger_teacher).split(":")[0] \
+                != "scripted" and not str(self.dagger_teacher).endswith(".zip"):
             raise ValueError(f"TrainConfig.dagger_teacher={self.dagger_teacher!r}; allowed "
-                             "None, 'scripted' or a path to an SB3 .zip")
+                             "None, 'scripted', 'scripted:escape=RAD' or a path to an SB3 "
+                             ".zip")
 
     def env_kwargs(self, robots: int) -> dict[str, Any]:
         """Keyword arguments of ``swarm_v0.parallel_env`` for one stage."""

@@ -2,8 +2,8 @@
 
 The student (the policy being trained) acts on its own tracker estimates and a teacher labels
 every state the student visits: DAgger (Ross, Gordon and Bagnell, AISTATS 2011). The teacher
-(``dagger_teacher``: an SB3 checkpoint, its deterministic action, or ``"scripted"``,
-:mod:`amber_env.scripted`) answers either the same estimate observation
+(``dagger_teacher``: an SB3 checkpoint, its deterministic action, or ``"scripted"`` /
+``"scripted:escape=RAD"``, :mod:`amber_env.scripted`) answers either the same estimate observation
 (``dagger_teacher_view: estimate``) or, as a privileged expert ("Learning by Cheating", Chen et
 al., CoRL 2019), the simulator's truth observation (``truth``,
 :attr:`amber_loc.wrappers.LocalizationWrapper.truth_observations`).
@@ -114,8 +114,8 @@ def dagger(model: Any, cfg: TrainConfig, make: Callable[[int], Any],
     "rounds": [per-round stats with "samples" and "loss"], "wall_s"}``; ``verbose`` prints
     a line per round."""
     if not cfg.dagger_teacher:
-        raise ValueError("TrainConfig.dagger_rounds > 0 needs dagger_teacher (an SB3 zip or "
-                         "'scripted')")
+        raise ValueError("TrainConfig.dagger_rounds > 0 needs dagger_teacher (an SB3 zip, "
+                         "'scripted' or 'scripted:escape=RAD')")
     t0 = time.perf_counter()
     teacher = load_policy(cfg.dagger_teacher)
     _check_teacher(teacher, cfg)

@@ -56,7 +56,7 @@ from .vec_env import pad_observations
 
 __all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
            "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner", "ScriptedRunner",
-           "parse_env_overrides", "validate"]
+           "parse_env_overrides", "validate", "make_env", "is_scripted"]
 
 DEFAULT_POLICY = str(Path(__file__).resolve().parent / "checkpoints" / "formation_oracle.zip")
 Z95 = 1.959963984540054
@@ -116,7 +116,7 @@ class PolicyRunner:
                    json.loads(side.read_text()) if side.exists() else {})
 
     def _bind(self, model: Any, meta: dict[str, Any]) -> None:
-        self.model, self.meta = model, meta
+        self.model, self.meta, self.name = model, meta, self.path.stem
         fe: Any = model.policy.features_extractor
         self.k_max, self.cov = int(fe.k), bool(fe.cov)
 
@@ -149,10 +149,17 @@ class PolicyRunner:
 class ScriptedRunner:
     """``--policy scripted``: the observation-driven scripted controller
     (:func:`amber_env.scripted.scripted_actions`) as a non-learned baseline; it acts on the same
-    wrapper observations, so it runs on any tracker."""
+    wrapper observations, so it runs on any tracker. ``--policy scripted:escape=1.5`` turns
+    on its escape from obstacles (the only option; :mod:`amber_env.scripted`)."""
 
-    def __init__(self) -> None:
+    def __init__(self, escape: float = 0.0) -> None:
+        if isinstance(escape, bool) or not isinstance(escape, (int, float)) \
+                or not abs(escape) <= math.pi:
+            raise ValueError(f"scripted controller escape={escape!r} must be a number in "
+                             "[-pi, pi] (the escape turn in rad; 0 turns it off)")
+        self.escape = float(escape)
         self.path = Path("scripted")
+        self.name = "scripted" if not escape else f"scripted:escape={escape:g}"
         self.k_max, self.cov = TaskConfig().neighbours, False  # the task's default count
         self.meta: dict[str, Any] = {}
         self.cfg: Any = None
@@ -166,12 +173,24 @@ class ScriptedRunner:
     def act(self, obs: dict[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
         from amber_env.scripted import scripted_actions
         assert self.cfg is not None, "prepare(env) first"
-        return scripted_actions(self.cfg, obs)
+        return scripted_actions(self.cfg, obs, escape=self.escape)
+
+
+def is_scripted(spec: str | Path) -> bool:
+    """Whether ``spec`` names the scripted controller (``scripted`` or ``scripted:key=value``)."""
+    return str(spec).split(":")[0] == "scripted"
 
 
 def load_policy(path: str | Path) -> PolicyRunner | ScriptedRunner:
-    """An SB3 zip, or ``"scripted"`` for :class:`ScriptedRunner`."""
-    return ScriptedRunner() if str(path) == "scripted" else PolicyRunner(path)
+    """An SB3 zip, or ``"scripted"`` / ``"scripted:escape=1.5"`` for :class:`ScriptedRunner`."""
+    if not is_scripted(path):
+        return PolicyRunner(path)
+    _, opts = parse_tracker(str(path))
+    if set(opts) - {"escape"}:
+        raise ValueError(f"policy spec {str(path)!r}: unknown option(s) "
+                         f"{sorted(set(opts) - {'escape'})}; the scripted controller takes "
+                         "only escape=RAD (e.g. scripted:escape=1.5)")
+    return ScriptedRunner(**opts)
 
 
 def parse_env_overrides(items: list[str]) -> dict[str, Any]:
@@ -180,9 +199,12 @@ def parse_env_overrides(items: list[str]) -> dict[str, Any]:
     return _key_values(items, "env override (KEY=VALUE, e.g. task.feasible_turns=false)")
 
 
-def _make_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int, spec: str,
-              seed: int, max_steps: int | None,
-              env: dict[str, Any] | None = None) -> LocalizationWrapper:
+def make_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int, spec: str,
+             seed: int, max_steps: int | None,
+             env: dict[str, Any] | None = None) -> LocalizationWrapper:
+    """The tracker env ``evaluate`` runs ``runner`` in: ``scenario`` with ``robots`` robots,
+    the runner's training env overrides and neighbour count, then ``env`` (dotted overrides),
+    wrapped with the tracker ``spec`` (:func:`parse_tracker`); ``runner`` is prepared on it."""
     return _make_tracker_env(runner, scenario, robots, *parse_tracker(spec), seed, max_steps,
                              env)
 
@@ -204,7 +226,7 @@ def _make_tracker_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robo
 def _summarize(runner: PolicyRunner | ScriptedRunner, spec: str, robots: int,
                rows: list[dict[str, float]], options: dict[str, Any]) -> dict[str, Any]:
     s = np.array([r["success"] for r in rows])
-    out: dict[str, Any] = {"policy": runner.path.stem, "tracker": spec,
+    out: dict[str, Any] = {"policy": runner.name, "tracker": spec,
                            "tracker_options": dict(options), "robots": robots,
                            "episodes": len(rows), "success_rate": float(s.mean()),
                            "success_ci95": list(wilson_interval(int(s.sum()), len(rows))),
@@ -242,12 +264,12 @@ def _rows(runner: PolicyRunner | ScriptedRunner, wrapped: LocalizationWrapper,
 def _episodes(policy: str | Path, make: tuple, seeds: list[int], lockstep: int = 1
               ) -> tuple[list[dict[str, float]], dict[str, Any]]:
     """A worker of :func:`evaluate`: the episodes ``seeds`` on an env built from ``make``
-    (:func:`_make_env`'s arguments after the runner) as the serial run builds it, and the
+    (:func:`make_env`'s arguments after the runner) as the serial run builds it, and the
     env's tracker options."""
     import torch
     torch.set_num_threads(1)
     runner = load_policy(policy)
-    return _rows(runner, _make_env(runner, *make), seeds, lockstep)
+    return _rows(runner, make_env(runner, *make), seeds, lockstep)
 
 
 def _parallel_rows(pool: Any, workers: int, policy: str | Path, make: tuple,
@@ -321,13 +343,13 @@ def _evaluate_all(policy: str | Path, runner: PolicyRunner | ScriptedRunner, tra
             t0 = time.perf_counter()
             make = (scenario, n, spec, seed, max_steps, env)
             seeds = _seeds(seed, episodes)
-            rows, options = _rows(runner, _make_env(runner, *make), seeds, lockstep) \
+            rows, options = _rows(runner, make_env(runner, *make), seeds, lockstep) \
                 if pool is None else _parallel_rows(pool, workers, policy, make, seeds, lockstep)
             res = _summarize(runner, spec, n, rows, options)
             res["wall_s"] = time.perf_counter() - t0
             results.append(res)
             if progress:
-                print(f"{runner.path.stem} {spec:14s} robots={n:2d} success="
+                print(f"{runner.name} {spec:14s} robots={n:2d} success="
                       f"{res['success_rate']:.2f} [{res['success_ci95'][0]:.2f}, "
                       f"{res['success_ci95'][1]:.2f}] return={res['return']:.1f} "
                       f"rmse={res['rmse_m']:.3f} m ({res['wall_s']:.0f} s)", flush=True)

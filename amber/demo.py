@@ -172,7 +172,7 @@ def main(scenario: str = "anchored_lab", steps: int = 200, num_robots: int | Non
     summary["localization"] = {f"{name}_rmse_m": rmse[name]
                                for name in (tracker, *[t for t in rmse if t != tracker])}
     summary["task"] = {"name": u.cfg.task.name, "robots": u.cfg.num_robots, "steps": u._step,
-                       "controller": runner.path.stem if runner is not None else "scripted",
+                       "controller": runner.name if runner is not None else "scripted",
                        "tracker_in_loop": tracker,
                        u.task.metric: float(info.get(u.task.metric, float("nan"))),
                        "success": bool(info.get("success", False)),

@@ -4,6 +4,13 @@
 with neighbour repulsion, plus a formation follower's slot velocity where its ``extra`` block
 carries one (``task.slot_velocity``), and the formation leader tracks its commanded velocity.
 Used by the demo, the tests and as a non-learned baseline controller.
+
+``escape`` (rad, 0 = off, the default) frees followers pinned against an obstacle the
+observation does not show: a follower that drives at its target (heading within 0.5 rad,
+wanted speed above a third of ``robot.max_speed``) while its measured forward speed (the
+odometry block) stays under a tenth of the wanted one turns its heading ``escape`` rad to
+the left (a fixed side: it slides along the obstacle instead of dithering). Memoryless, and
+it reads only odometry, so it acts the same under every tracker.
 """
 
 from __future__ import annotations
@@ -29,16 +36,27 @@ def _repulsion(obs: np.ndarray, radius: float) -> np.ndarray:
     return -(nb[..., :2] * w[..., None]).sum(1)
 
 
-def scripted_actions(cfg: EnvConfig, obs: dict[str, np.ndarray], gain: float = 1.0) -> dict:
+def scripted_actions(cfg: EnvConfig, obs: dict[str, np.ndarray], gain: float = 1.0,
+                     escape: float = 0.0) -> dict:
     """Normalized actions for every agent in ``obs`` (see ``swarm_v0`` action space)."""
     if not obs:
         return {}
     agents = list(obs)
-    acts = scripted_action_array(cfg, np.stack([obs[a] for a in agents]), gain)
+    acts = scripted_action_array(cfg, np.stack([obs[a] for a in agents]), gain, escape)
     return {a: acts[i] for i, a in enumerate(agents)}
 
 
-def scripted_action_array(cfg: EnvConfig, obs: np.ndarray, gain: float = 1.0) -> np.ndarray:
+def _stuck(x: np.ndarray, heading: np.ndarray, speed: np.ndarray, max_speed: float
+           ) -> np.ndarray:
+    """(N,) bool: driving at the target (heading within 0.5 rad, wanted speed above a third of
+    ``max_speed``) while the measured forward speed stays under a tenth of it (pushing into
+    something the observation does not show)."""
+    want = np.minimum(speed, max_speed)
+    return (np.abs(heading) < 0.5) & (want > max_speed / 3) & (x[:, OWN] < 0.1 * want)
+
+
+def scripted_action_array(cfg: EnvConfig, obs: np.ndarray, gain: float = 1.0,
+                          escape: float = 0.0) -> np.ndarray:
     """(N, obs_dim) observations -> (N, action_dim) float32 actions (:func:`scripted_actions`
     on stacked rows; extra empty neighbour slots, mask 0, change nothing)."""
     x = np.asarray(obs, float)
@@ -55,6 +73,8 @@ def scripted_action_array(cfg: EnvConfig, obs: np.ndarray, gain: float = 1.0) ->
     speed = 2.5 * np.hypot(goal[:, 0], goal[:, 1])
     heading[ff] = np.arctan2(vel[ff, 1], vel[ff, 0])
     speed[ff] = np.hypot(vel[ff, 0], vel[ff, 1])
+    if escape:
+        heading = heading + escape * (_stuck(x, heading, speed, r.max_speed) & ~leader)
     if r.drive == "unicycle":
         acts[:, 0] = np.clip(speed * np.cos(heading) / r.max_speed, -1, 1)
         acts[:, 1] = np.clip(2.0 * heading / r.max_yaw_rate, -1, 1)

@@ -73,14 +73,9 @@ def summarize(rows: list[dict[str, Any]], tolerance: float) -> dict[str, Any]:
 def main(policy: str | None = None, tracker: str = "oracle", episodes: int = 100,
          seed: int = 1000, robots: int = 4, scenario: str = "cluttered_lab",
          max_steps: int | None = None, json_path: str | None = None) -> dict[str, Any]:
-    from agents.evaluate import DEFAULT_POLICY, load_policy, parse_tracker
-    from amber_env import swarm_v0
-    from amber_loc.wrappers import LocalizationWrapper
+    from agents.evaluate import DEFAULT_POLICY, load_policy, make_env
     runner = load_policy(policy or DEFAULT_POLICY)
-    name, kw = parse_tracker(tracker)
-    overrides = {} if max_steps is None else {"max_steps": max_steps}
-    env = LocalizationWrapper(swarm_v0.parallel_env(scenario, num_robots=robots, **overrides),
-                              name, seed=0, **kw)
+    env = make_env(runner, scenario, robots, tracker, 0, max_steps)  # as `amber evaluate` does
     if not hasattr(env.unwrapped.task, "slot_world"):
         raise ValueError(f"scenario={scenario!r} runs task "
                          f"{type(env.unwrapped.task).__name__}; slot floors need a formation "

@@ -66,9 +66,9 @@ def summarize(log: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def main(episodes: int = 20, seed: int = 3000, tracker: str = "anyamber", robots: int = 4,
          steps: int | None = None, json_path: str | None = None) -> dict[str, Any]:
-    from agents.evaluate import _make_env, load_policy, run_episode
+    from agents.evaluate import load_policy, make_env, run_episode
     runner = load_policy("scripted")
-    env = _make_env(runner, "cluttered_lab", robots, tracker, seed, steps)
+    env = make_env(runner, "cluttered_lab", robots, tracker, seed, steps)
     log: list[dict[str, Any]] = []
     clock = {"t": 0}
     _watch(env, log, clock)

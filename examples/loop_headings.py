@@ -27,11 +27,11 @@ import torch
 
 def record(episodes: int, steps: int, scenario: str, seed: int) -> list[tuple[list, list]]:
     """(frames, truths) per episode of the oracle policy (episode i uses seed + i)."""
-    from agents.evaluate import _make_env, load_policy
+    from agents.evaluate import load_policy, make_env
     runner = load_policy("agents/checkpoints/formation_oracle.zip")
     out = []
     for e in range(episodes):
-        env = _make_env(runner, scenario, 4, "oracle", seed, steps)
+        env = make_env(runner, scenario, 4, "oracle", seed, steps)
         obs, _ = env.reset(seed=seed + e)
         u = env.unwrapped
         frames, truths = [u.measurements()], [u.ground_truth()]

@@ -102,6 +102,8 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     assert all(r["mean_floor_m"] >= 0.0 and r["max_floor_m"] >= r["mean_floor_m"] - 1e-12
                for r in res["episodes"])
     assert json.loads((tmp_path / "ff.json").read_text())["summary"] == res["summary"]
+    scripted = fails.main(policy="scripted:escape=1.5", episodes=1, robots=3, max_steps=10)
+    assert scripted["policy"] == "scripted:escape=1.5" and len(scripted["episodes"]) == 1
     rows = [{"success": True, "mean_floor_m": 0.0, "max_floor_m": 0.0},
             {"success": False, "mean_floor_m": 0.1, "max_floor_m": 0.3},
             {"success": False, "mean_floor_m": 0.4, "max_floor_m": 0.9},
