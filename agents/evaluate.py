@@ -56,7 +56,7 @@ from .vec_env import pad_observations
 
 __all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
            "DEFAULT_POLICY", "load_policy", "run_episode", "PolicyRunner", "ScriptedRunner",
-           "parse_env_overrides", "validate", "make_env", "is_scripted"]
+           "parse_env_overrides", "validate", "make_env"]
 
 DEFAULT_POLICY = str(Path(__file__).resolve().parent / "checkpoints" / "formation_oracle.zip")
 Z95 = 1.959963984540054
@@ -176,14 +176,9 @@ class ScriptedRunner:
         return scripted_actions(self.cfg, obs, escape=self.escape)
 
 
-def is_scripted(spec: str | Path) -> bool:
-    """Whether ``spec`` names the scripted controller (``scripted`` or ``scripted:key=value``)."""
-    return str(spec).split(":")[0] == "scripted"
-
-
 def load_policy(path: str | Path) -> PolicyRunner | ScriptedRunner:
     """An SB3 zip, or ``"scripted"`` / ``"scripted:escape=1.5"`` for :class:`ScriptedRunner`."""
-    if not is_scripted(path):
+    if str(path).split(":")[0] != "scripted":
         return PolicyRunner(path)
     _, opts = parse_tracker(str(path))
     if set(opts) - {"escape"}:

@@ -5,8 +5,8 @@ with neighbour repulsion, plus a formation follower's slot velocity where its ``
 carries one (``task.slot_velocity``), and the formation leader tracks its commanded velocity.
 Used by the demo, the tests and as a non-learned baseline controller.
 
-``escape`` (rad, 0 = off, the default) frees followers pinned against an obstacle the
-observation does not show: a follower that drives at its target (heading within 0.5 rad,
+``escape`` (rad, 0 = off, the default; unicycle robots only) frees followers pinned against
+an obstacle the observation does not show: a follower that drives at its target (heading within 0.5 rad,
 wanted speed above a third of ``robot.max_speed``) while its measured forward speed (the
 odometry block) stays under a tenth of the wanted one turns its heading ``escape`` rad to
 the left (a fixed side: it slides along the obstacle instead of dithering). Memoryless, and
@@ -73,6 +73,10 @@ def scripted_action_array(cfg: EnvConfig, obs: np.ndarray, gain: float = 1.0,
     speed = 2.5 * np.hypot(goal[:, 0], goal[:, 1])
     heading[ff] = np.arctan2(vel[ff, 1], vel[ff, 0])
     speed[ff] = np.hypot(vel[ff, 0], vel[ff, 1])
+    if escape and r.drive != "unicycle":
+        raise ValueError(f"scripted controller escape={escape!r} needs robot.drive="
+                         f"'unicycle' (it turns the heading); this env's is {r.drive!r}: "
+                         "use escape=0")
     if escape:
         heading = heading + escape * (_stuck(x, heading, speed, r.max_speed) & ~leader)
     if r.drive == "unicycle":

@@ -47,6 +47,9 @@ def test_escape_turns_only_a_pinned_follower_and_to_the_left():
     moving = _follower(cfg, cfg.robot.max_speed)  # driving freely: no escape
     np.testing.assert_array_equal(scripted_action_array(cfg, moving, escape=1.5),
                                   scripted_action_array(cfg, moving))
+    holo = swarm_v0.parallel_env("cluttered_lab", num_robots=4, robot={"drive": "holonomic"})
+    with pytest.raises(ValueError, match="escape=1.5 needs robot.drive='unicycle'"):
+        scripted_action_array(holo.unwrapped.cfg, np.zeros((1, 16), np.float32), escape=1.5)
     lead = _follower(cfg, 0.0, leader=True)  # the leader tracks its command regardless
     np.testing.assert_array_equal(scripted_action_array(cfg, lead, escape=1.5),
                                   scripted_action_array(cfg, lead))
