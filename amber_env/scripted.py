@@ -5,12 +5,12 @@ with neighbour repulsion, plus a formation follower's slot velocity where its ``
 carries one (``task.slot_velocity``), and the formation leader tracks its commanded velocity.
 Used by the demo, the tests and as a non-learned baseline controller.
 
-``escape`` (rad, 0 = off, the default; unicycle robots only) frees followers pinned against
-an obstacle the observation does not show: a follower that drives at its target (heading within 0.5 rad,
-wanted speed above a third of ``robot.max_speed``) while its measured forward speed (the
-odometry block) stays under a tenth of the wanted one turns its heading ``escape`` rad to
-the left (a fixed side: it slides along the obstacle instead of dithering). Memoryless, and
-it reads only odometry, so it acts the same under every tracker.
+``escape`` (rad, 0 = off, the default; unicycle robots only) frees followers pinned against an
+obstacle the observation does not show: a follower that drives at its target (heading within 0.5
+rad, wanted speed above a third of ``robot.max_speed``) while its measured forward speed (the
+odometry block) stays under a tenth of the wanted one turns its heading ``escape`` rad to the
+left (a fixed side: it slides along the obstacle instead of dithering). Memoryless, and it reads
+only odometry, so it acts the same under every tracker.
 """
 
 from __future__ import annotations
