@@ -6,13 +6,16 @@ Runs a policy (an SB3 zip, ``scripted``, or the shipped default) with a tracker 
 far the slot lies inside a box or a wall, each inflated by the robot radius, i.e. the least
 error any robot could have there (0 for a free slot; the depth of the deepest obstacle, a lower
 bound where obstacles overlap). An episode is *unwinnable* when the followers' mean floor alone
-reaches the tolerance, and *blocked* when any slot has a floor > 0::
+reaches the tolerance, and *blocked* when any slot has a floor > 0. A failure is *pinned*
+when a follower with a free slot ends more than 0.5 m from it, within 0.1 m of a box or wall
+(held against an obstacle between it and its slot)::
 
     python examples/formation_failures.py --policy agents/checkpoints/formation_oracle.zip \\
         --episodes 100 --seed 1000 --json out/formation_failures.json
 
 Prints the success rate, the share of episodes blocked and unwinnable, and how many failures
-were blocked; the JSON has every episode's success, final mean error and floor.
+were blocked, unwinnable and pinned; the JSON has every episode's success, final mean error
+and floor, and whether it ended pinned.
 """
 
 from __future__ import annotations
@@ -25,36 +28,53 @@ import numpy as np
 from amber_env.atomic import write_json
 
 
+def _depth(env: Any, points: np.ndarray) -> np.ndarray:
+    """(P,) how deep each point (P, 2) lies inside a box or wall inflated by the robot radius
+    (m; negative: its clearance, the gap a robot centred there leaves to the nearest one)."""
+    u = env.unwrapped
+    r = u.cfg.robot.radius
+    xmin, ymin, xmax, ymax = u.world.bounds
+    depth = np.stack([xmin + r - points[:, 0], points[:, 0] - (xmax - r),
+                      ymin + r - points[:, 1], points[:, 1] - (ymax - r)]).max(0)
+    boxes = u.world.boxes
+    if len(boxes):
+        q = np.abs(boxes.to_local(points)) - boxes.half[None]  # (P, B, 2)
+        signed = np.hypot(np.maximum(q[..., 0], 0.0), np.maximum(q[..., 1], 0.0)) \
+            + np.minimum(q.max(-1), 0.0)
+        depth = np.maximum(depth, (r - signed).max(1))
+    return depth
+
+
 def slot_floor(env: Any) -> tuple[np.ndarray, np.ndarray]:
     """Per follower (N-1,), for the env's current state: how deep its slot lies inside a box
     or wall inflated by the robot radius (m; 0 when a robot could stand on it), and its
     distance to the slot (the task's slot error)."""
-    u = env.unwrapped
-    state = u.world.state()
-    slots = u.task.slot_world(state.position, state.yaw)[1:]
-    r = u.cfg.robot.radius
-    xmin, ymin, xmax, ymax = u.world.bounds
-    wall = np.stack([xmin + r - slots[:, 0], slots[:, 0] - (xmax - r),
-                     ymin + r - slots[:, 1], slots[:, 1] - (ymax - r)]).max(0)
-    pen = np.zeros(len(slots))
-    boxes = u.world.boxes
-    if len(boxes):
-        q = np.abs(boxes.to_local(slots)) - boxes.half[None]  # (S, B, 2)
-        signed = np.hypot(np.maximum(q[..., 0], 0.0), np.maximum(q[..., 1], 0.0)) \
-            + np.minimum(q.max(-1), 0.0)
-        pen = (r - signed).max(1)
+    state = env.unwrapped.world.state()
+    slots = env.unwrapped.task.slot_world(state.position, state.yaw)[1:]
     err = np.linalg.norm(state.position[1:, :2] - slots, axis=1)
-    return np.maximum(np.maximum(pen, wall), 0.0), err
+    return np.maximum(_depth(env, slots), 0.0), err
+
+
+PINNED_ERROR_M, PINNED_GAP_M = 0.5, 0.1
+
+
+def pinned(env: Any, floor: np.ndarray, err: np.ndarray) -> np.ndarray:
+    """(N-1,) bool: followers whose slot is free (floor 0) but who end more than
+    ``PINNED_ERROR_M`` from it, within ``PINNED_GAP_M`` of a box or wall (held against an
+    obstacle between them and the slot: what ``scripted:escape=RAD`` frees)."""
+    gap = -_depth(env, env.unwrapped.world.state().position[1:, :2])
+    return (floor == 0.0) & (err > PINNED_ERROR_M) & (gap < PINNED_GAP_M)
 
 
 def run(runner: Any, env: Any, seed: int) -> dict[str, Any]:
     """One episode from ``reset(seed=seed)`` (:func:`agents.episodes.run_episode`): success,
-    the final mean slot error and floor."""
+    the final mean slot error and floor, and whether a follower ends pinned (:func:`pinned`)."""
     from agents.episodes import run_episode
     success = run_episode(runner, env, seed)["success"]
     floor, err = slot_floor(env)
     return {"seed": seed, "success": bool(success), "mean_error_m": float(err.mean()),
-            "mean_floor_m": float(floor.mean()), "max_floor_m": float(floor.max())}
+            "mean_floor_m": float(floor.mean()), "max_floor_m": float(floor.max()),
+            "pinned": bool(pinned(env, floor, err).any())}
 
 
 def summarize(rows: list[dict[str, Any]], tolerance: float) -> dict[str, Any]:
@@ -67,6 +87,8 @@ def summarize(rows: list[dict[str, Any]], tolerance: float) -> dict[str, Any]:
             "blocked": float(blocked.mean()), "unwinnable": float(lost.mean()),
             "failures": int((~won).sum()), "failures_blocked": int((~won & blocked).sum()),
             "failures_unwinnable": int((~won & lost).sum()),
+            "failures_pinned": int((~won & np.array([r.get("pinned", False) for r in rows],
+                                                     bool)).sum()),
             "upper_bound_success": float(1.0 - lost.mean())}
 
 

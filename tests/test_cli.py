@@ -111,6 +111,8 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     s = fails.summarize(rows, tolerance=0.3)
     assert (s["success_rate"], s["blocked"], s["unwinnable"]) == (0.25, 0.5, 0.25)
     assert (s["failures"], s["failures_blocked"], s["failures_unwinnable"]) == (3, 2, 1)
+    rows[3]["pinned"] = rows[0]["pinned"] = True  # a won episode's pin is no failure
+    assert fails.summarize(rows, tolerance=0.3)["failures_pinned"] == 1
     with pytest.raises(ValueError, match="formation task"):
         fails.main(episodes=1, scenario="open_field", max_steps=2)
     diag = _load("association_diagnostics")
