@@ -22,6 +22,18 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "train"
 EXTRACTORS = ("deepsets", "attention")
 
 
+def _check_teacher_spec(spec: str) -> None:
+    """ValueError unless ``spec`` is a valid scripted spec or names an SB3 .zip."""
+    from amber_env.scripted import parse_scripted_spec
+    try:
+        scripted = parse_scripted_spec(spec) is not None
+    except ValueError as err:
+        raise ValueError(f"TrainConfig.dagger_teacher={spec!r}: {err}") from None
+    if not scripted and not spec.endswith(".zip"):
+        raise ValueError(f"TrainConfig.dagger_teacher={spec!r}; allowed None, 'scripted', "
+                         "'scripted:escape=RAD' or a path to an SB3 .zip")
+
+
 @dataclass(frozen=True)
 class TrainConfig(Checked):
     """PPO on a swarm scenario with a tracker in the loop; one policy shared by every robot.
@@ -121,11 +133,8 @@ class TrainConfig(Checked):
         if self.dagger_rounds and not self.dagger_teacher:
             raise ValueError(f"TrainConfig.dagger_rounds={self.dagger_rounds!r} needs "
                              "dagger_teacher: an SB3 zip or 'scripted'")
-        if self.dagger_teacher is not None and str(self.dagger_teacher).split(":")[0] \
-                != "scripted" and not str(self.dagger_teacher).endswith(".zip"):
-            raise ValueError(f"TrainConfig.dagger_teacher={self.dagger_teacher!r}; allowed "
-                             "None, 'scripted', 'scripted:escape=RAD' or a path to an SB3 "
-                             ".zip")
+        if self.dagger_teacher is not None:
+            _check_teacher_spec(str(self.dagger_teacher))
 
     def env_kwargs(self, robots: int) -> dict[str, Any]:
         """Keyword arguments of ``swarm_v0.parallel_env`` for one stage."""

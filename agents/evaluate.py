@@ -153,11 +153,8 @@ class ScriptedRunner:
     on its escape from obstacles (the only option; :mod:`amber_env.scripted`)."""
 
     def __init__(self, escape: float = 0.0) -> None:
-        if isinstance(escape, bool) or not isinstance(escape, (int, float)) \
-                or not abs(escape) <= math.pi:
-            raise ValueError(f"scripted controller escape={escape!r} must be a number in "
-                             "[-pi, pi] (the escape turn in rad; 0 turns it off)")
-        self.escape = float(escape)
+        from amber_env.scripted import check_escape
+        self.escape = check_escape(escape)
         self.path = Path("scripted")
         self.name = "scripted" if not escape else f"scripted:escape={escape:g}"
         self.k_max, self.cov = TaskConfig().neighbours, False  # the task's default count
@@ -178,14 +175,9 @@ class ScriptedRunner:
 
 def load_policy(path: str | Path) -> PolicyRunner | ScriptedRunner:
     """An SB3 zip, or ``"scripted"`` / ``"scripted:escape=1.5"`` for :class:`ScriptedRunner`."""
-    if str(path).split(":")[0] != "scripted":
-        return PolicyRunner(path)
-    _, opts = parse_tracker(str(path))
-    if set(opts) - {"escape"}:
-        raise ValueError(f"policy spec {str(path)!r}: unknown option(s) "
-                         f"{sorted(set(opts) - {'escape'})}; the scripted controller takes "
-                         "only escape=RAD (e.g. scripted:escape=1.5)")
-    return ScriptedRunner(**opts)
+    from amber_env.scripted import parse_scripted_spec
+    escape = parse_scripted_spec(str(path))
+    return PolicyRunner(path) if escape is None else ScriptedRunner(escape)
 
 
 def parse_env_overrides(items: list[str]) -> dict[str, Any]:

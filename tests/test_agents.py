@@ -508,7 +508,8 @@ def test_every_shipped_policy_loads_with_its_sidecar():
     """Each ``agents/checkpoints/*.zip`` has a ``.json`` sidecar whose config names only
     TrainConfig fields, and its policy takes the observation that config gives."""
     shipped = sorted((CONFIG_DIR.parents[1] / "agents" / "checkpoints").glob("*.zip"))
-    assert len(shipped) >= 9 and any(p.stem == "formation_oracle_1200k" for p in shipped)
+    assert len(shipped) >= 10 and {"formation_oracle_1200k", "formation_anyamber_dagger_escape"} \
+        <= {p.stem for p in shipped}
     fields = set(TrainConfig.__dataclass_fields__)
     for path in shipped:
         meta = json.loads(path.with_suffix(".json").read_text())

@@ -89,3 +89,7 @@ def test_dagger_teacher_accepts_the_scripted_spec():
     assert cfg.dagger_teacher == "scripted:escape=1.5"
     with pytest.raises(ValueError, match="scripted:escape=RAD"):
         TrainConfig(dagger_rounds=1, dagger_teacher="scriptedx")
+    for bad, shown in (("scripted:gain=2", "unknown option 'gain=2'"),
+                       ("scripted:escape=9", "escape=9 must be a number")):
+        with pytest.raises(ValueError, match=rf"TrainConfig.dagger_teacher='{bad}': .*{shown}"):
+            TrainConfig(dagger_rounds=1, dagger_teacher=bad)

@@ -1,9 +1,10 @@
 # Formation, 4 robots, the anchor-free cluttered lab, the AnyAmber tracker in the loop, trained
 # by imitation on its own states (agents/dagger.py) as formation_4_anyamber_dagger.yaml, with
-# one change: the teacher is the scripted controller with its escape from obstacles
+# two changes: the teacher is the scripted controller with its escape from obstacles
 # (scripted:escape=1.5, amber_env/scripted.py), which frees followers pinned against boxes the
-# observation does not show. The escape reads only odometry, so the teacher keeps its
-# robustness to the tracker. Session 28; README "Question 2".
+# observation does not show, and 40 fitting passes a round instead of 20 (its labels fit
+# slower). The escape reads only odometry, so the teacher keeps its robustness to the tracker.
+# Session 28; 40 passes and shipped in session 29; README "A teacher that escapes obstacles".
 name: formation_4_anyamber_dagger_escape
 scenario: cluttered_lab
 robots: [4]
@@ -18,7 +19,7 @@ dagger_teacher_view: estimate
 dagger_rounds: 4
 dagger_episodes: 10
 dagger_beta: 0.5
-dagger_epochs: 20
+dagger_epochs: 40   # twice the session-19 student's passes: the escape's labels fit slower (README)
 dagger_learning_rate: 0.0003
 out_dir: out/train
-save_path: out/train/formation_anyamber_dagger_escape.zip
+save_path: agents/checkpoints/formation_anyamber_dagger_escape.zip   # shipped (session 29)
