@@ -67,9 +67,9 @@ class SensorLog:
         los = np.concatenate(self.los_err) if self.los_err else np.zeros(0)
         nlos = np.concatenate(self.nlos_err) if self.nlos_err else np.zeros(0)
         pairs = np.stack(self.err_by_pair) if self.err_by_pair else np.zeros((0, 0))
-        with np.errstate(all="ignore"):
-            bias = np.nanmean(pairs, 0) if pairs.size else np.zeros(0)
-            resid = (pairs - bias)[np.isfinite(pairs)] if pairs.size else np.zeros(0)
+        fin = np.isfinite(pairs)  # a pair never measured has no bias (and no residual)
+        bias = np.where(fin, pairs, 0.0).sum(0) / np.maximum(fin.sum(0), 1)
+        resid = (pairs - bias)[fin]
         ang = np.concatenate(self.bearing_err) if self.bearing_err else np.zeros(0)
         return {
             "uwb": {"slots": self.slots, "valid_fraction": self.valid / max(self.slots, 1),
