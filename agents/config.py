@@ -132,7 +132,7 @@ class TrainConfig(Checked):
                              "init_policy: it protects a loaded policy (0 without one)")
         if self.dagger_rounds and not self.dagger_teacher:
             raise ValueError(f"TrainConfig.dagger_rounds={self.dagger_rounds!r} needs "
-                             "dagger_teacher: an SB3 zip or 'scripted'")
+                             "dagger_teacher: an SB3 zip, 'scripted' or 'scripted:escape=RAD'")
         if self.dagger_teacher is not None:
             _check_teacher_spec(str(self.dagger_teacher))
 

@@ -108,6 +108,7 @@ def scripted_action_array(cfg: EnvConfig, obs: np.ndarray, gain: float = 1.0,
                          f"'unicycle' (it turns the heading); this env's is {r.drive!r}: "
                          "use escape=0")
     if escape:
+        escape = check_escape(escape)
         heading = heading + escape * (_stuck(x, heading, speed, r.max_speed) & ~leader)
     if r.drive == "unicycle":
         acts[:, 0] = np.clip(speed * np.cos(heading) / r.max_speed, -1, 1)

@@ -50,6 +50,8 @@ def test_escape_turns_only_a_pinned_follower_and_to_the_left():
     holo = swarm_v0.parallel_env("cluttered_lab", num_robots=4, robot={"drive": "holonomic"})
     with pytest.raises(ValueError, match="escape=1.5 needs robot.drive='unicycle'"):
         scripted_action_array(holo.unwrapped.cfg, np.zeros((1, 16), np.float32), escape=1.5)
+    with pytest.raises(ValueError, match=r"escape=4.0 must be a number in \[-pi, pi\]"):
+        scripted_action_array(cfg, pinned, escape=4.0)  # a direct call is checked too
     lead = _follower(cfg, 0.0, leader=True)  # the leader tracks its command regardless
     np.testing.assert_array_equal(scripted_action_array(cfg, lead, escape=1.5),
                                   scripted_action_array(cfg, lead))
