@@ -26,10 +26,10 @@ def _settings(env: dict[str, Any], items: list[str]) -> dict[str, Any]:
     config's ``env`` mapping (the rest of it kept), other keys replace a field."""
     import copy
 
-    from .evaluate import _key_values
+    from .specs import key_values
     out: dict[str, Any] = {}
     merged = copy.deepcopy(env)
-    for key, value in _key_values(items, "train --set (KEY=VALUE, e.g. learning_rate=1e-5 "
+    for key, value in key_values(items, "train --set (KEY=VALUE, e.g. learning_rate=1e-5 "
                                          "or env.task.collision_penalty=0.05)").items():
         value = _number(value)
         if not key.startswith("env."):

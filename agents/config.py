@@ -24,9 +24,9 @@ EXTRACTORS = ("deepsets", "attention")
 
 def _check_teacher_spec(spec: str) -> None:
     """ValueError unless ``spec`` is a valid scripted spec or names an SB3 .zip."""
-    from amber_env.scripted import parse_scripted_spec
+    from .specs import scripted_escape
     try:
-        scripted = parse_scripted_spec(spec) is not None
+        scripted = scripted_escape(spec) is not None
     except ValueError as err:
         raise ValueError(f"TrainConfig.dagger_teacher={spec!r}: {err}") from None
     if not scripted and not spec.endswith(".zip"):

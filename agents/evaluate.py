@@ -52,6 +52,7 @@ from amber_env.config import TaskConfig
 from amber_loc.wrappers import LocalizationWrapper
 
 from .episodes import lockstep_copies, run_episode, run_lockstep
+from .specs import key_values, parse_tracker, scripted_escape
 from .vec_env import pad_observations
 
 __all__ = ["evaluate", "wilson_interval", "mean_interval", "parse_tracker", "plot_results",
@@ -82,25 +83,6 @@ def mean_interval(x: np.ndarray, z: float = Z95) -> tuple[float, float, float]:
     m = float(x.mean())
     half = z * float(x.std(ddof=1)) / math.sqrt(x.size) if x.size > 1 else float("nan")
     return m, m - half, m + half
-
-
-def _key_values(items: list[str], what: str) -> dict[str, Any]:
-    """``["key=value", ...]`` -> dict, values parsed as YAML scalars; ``what`` names the
-    source in the error."""
-    import yaml
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ValueError(f"{what}: {item!r} is not key=value")
-        out[key.strip()] = yaml.safe_load(value)
-    return out
-
-
-def parse_tracker(spec: str) -> tuple[str, dict[str, Any]]:
-    """``"name:key=value:..."`` -> (name, kwargs); values parsed as YAML scalars."""
-    name, *opts = spec.split(":")
-    return name, _key_values(opts, f"tracker spec {spec!r}: option")
 
 
 class PolicyRunner:
@@ -175,15 +157,14 @@ class ScriptedRunner:
 
 def load_policy(path: str | Path) -> PolicyRunner | ScriptedRunner:
     """An SB3 zip, or ``"scripted"`` / ``"scripted:escape=1.5"`` for :class:`ScriptedRunner`."""
-    from amber_env.scripted import parse_scripted_spec
-    escape = parse_scripted_spec(str(path))
+    escape = scripted_escape(str(path))
     return PolicyRunner(path) if escape is None else ScriptedRunner(escape)
 
 
 def parse_env_overrides(items: list[str]) -> dict[str, Any]:
     """``["task.feasible_turns=false", "uwb.noise_std=0.2"]`` -> env keyword overrides
     (dotted paths of :class:`~amber_env.config.EnvConfig`; values parsed as YAML scalars)."""
-    return _key_values(items, "env override (KEY=VALUE, e.g. task.feasible_turns=false)")
+    return key_values(items, "env override (KEY=VALUE, e.g. task.feasible_turns=false)")
 
 
 def make_env(runner: PolicyRunner | ScriptedRunner, scenario: str, robots: int, spec: str,

@@ -24,7 +24,7 @@ from .belief import NEIGHBOUR_FEATURES
 from .config import EnvConfig
 from .tasks.base import EXTRA, ODOM, OWN, TARGET
 
-__all__ = ["scripted_actions", "scripted_action_array", "check_escape", "parse_scripted_spec"]
+__all__ = ["scripted_actions", "scripted_action_array", "check_escape"]
 
 _T0 = OWN + ODOM
 _E0 = _T0 + TARGET
@@ -38,24 +38,6 @@ def check_escape(escape: Any) -> float:
         raise ValueError(f"scripted controller escape={escape!r} must be a number in "
                          "[-pi, pi] (the escape turn in rad; 0 turns it off)")
     return float(escape)
-
-
-def parse_scripted_spec(spec: str) -> float | None:
-    """The escape of a policy spec ``"scripted"`` (0.0) or ``"scripted:escape=RAD"``; None
-    for any other spec (a checkpoint path). A scripted spec with another option, an option
-    that is not ``key=value`` or a bad value raises ValueError."""
-    import yaml
-    name, *opts = str(spec).split(":")
-    if name != "scripted":
-        return None
-    escape: Any = 0.0
-    for opt in opts:
-        key, sep, value = opt.partition("=")
-        if not sep or key.strip() != "escape":
-            raise ValueError(f"policy spec {str(spec)!r}: unknown option {opt!r}; the scripted "
-                             "controller takes only escape=RAD (e.g. scripted:escape=1.5)")
-        escape = yaml.safe_load(value)
-    return check_escape(escape)
 
 
 def _repulsion(obs: np.ndarray, radius: float) -> np.ndarray:
