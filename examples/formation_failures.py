@@ -8,14 +8,20 @@ error any robot could have there (0 for a free slot; the depth of the deepest ob
 bound where obstacles overlap). An episode is *unwinnable* when the followers' mean floor alone
 reaches the tolerance, and *blocked* when any slot has a floor > 0. A failure is *pinned*
 when a follower with a free slot ends more than 0.5 m from it, within 0.1 m of a box or wall
-(held against an obstacle between it and its slot)::
+(held against an obstacle between it and its slot). Each episode also splits the followers'
+final slot error into what the tracker puts there and what the controller leaves
+(:func:`slot_error_split`): *belief error*, how far the slot offset in a follower's
+observation (the ``target`` block, from its tracker view) lies from the one ground truth
+gives, and *believed offset*, how far the follower still is from its slot as it believes
+(the controller's lag). The true error is at most their sum::
 
     python examples/formation_failures.py --policy agents/checkpoints/formation_oracle.zip \\
         --episodes 100 --seed 1000 --json out/formation_failures.json
 
-Prints the success rate, the share of episodes blocked and unwinnable, and how many failures
-were blocked, unwinnable and pinned; the JSON has every episode's success, final mean error
-and floor, and whether it ended pinned.
+Prints the success rate, the share of episodes blocked and unwinnable, how many failures
+were blocked, unwinnable and pinned, and the mean belief error and believed offset over won
+and lost episodes; the JSON has every episode's success, final mean error, floor, belief
+error and believed offset, and whether it ended pinned.
 """
 
 from __future__ import annotations
@@ -66,15 +72,53 @@ def pinned(env: Any, floor: np.ndarray, err: np.ndarray) -> np.ndarray:
     return (floor == 0.0) & (err > PINNED_ERROR_M) & (gap < PINNED_GAP_M)
 
 
+def slot_error_split(obs: dict[str, np.ndarray], truth: dict[str, np.ndarray]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per follower (every agent but the first, the leader), from its observation ``obs`` and
+    the one ground truth gives (``truth``, the wrapper's ``truth_observations``): the belief
+    error, the distance between the slot offsets (x-y of the ``target`` block) of the two,
+    and the believed offset, the length of the observed one (m each; (N-1,) each)."""
+    from amber_env.tasks.base import ODOM, OWN
+    agents = list(obs)[1:]
+    seen = np.array([obs[a][OWN + ODOM:OWN + ODOM + 2] for a in agents], float).reshape(-1, 2)
+    true = np.array([truth[a][OWN + ODOM:OWN + ODOM + 2] for a in agents],
+                    float).reshape(-1, 2)
+    return np.linalg.norm(seen - true, axis=1), np.linalg.norm(seen, axis=1)
+
+
+def _play(runner: Any, env: Any, seed: int) -> tuple[bool, np.ndarray, np.ndarray]:
+    """One episode from ``reset(seed=seed)``: success at the last step and the last
+    observation's :func:`slot_error_split`."""
+    obs, _ = env.reset(seed=seed)
+    k = env.unwrapped.k
+    infos: dict[str, dict[str, Any]] = {}
+    while env.agents:
+        obs, _, _, _, infos = env.step(runner.act(obs, k))
+    belief, believed = slot_error_split(obs, env.truth_observations)
+    return bool(next(iter(infos.values()), {}).get("success", False)), belief, believed
+
+
 def run(runner: Any, env: Any, seed: int) -> dict[str, Any]:
-    """One episode from ``reset(seed=seed)`` (:func:`agents.episodes.run_episode`): success,
-    the final mean slot error and floor, and whether a follower ends pinned (:func:`pinned`)."""
-    from agents.episodes import run_episode
-    success = run_episode(runner, env, seed)["success"]
+    """One episode (:func:`_play`): success, the final mean slot error and floor, whether a
+    follower ends pinned (:func:`pinned`) and the final mean belief error and believed offset
+    (:func:`slot_error_split`)."""
+    success, belief, believed = _play(runner, env, seed)
     floor, err = slot_floor(env)
-    return {"seed": seed, "success": bool(success), "mean_error_m": float(err.mean()),
+    return {"seed": seed, "success": success, "mean_error_m": float(err.mean()),
             "mean_floor_m": float(floor.mean()), "max_floor_m": float(floor.max()),
-            "pinned": bool(pinned(env, floor, err).any())}
+            "pinned": bool(pinned(env, floor, err).any()),
+            "belief_error_m": float(belief.mean()), "believed_offset_m": float(believed.mean())}
+
+
+def _split_means(rows: list[dict[str, Any]], won: np.ndarray) -> dict[str, float | None]:
+    """Mean belief error and believed offset over won and over lost episodes (None where
+    there are none, or the rows lack them)."""
+    out: dict[str, float | None] = {}
+    for key in ("belief_error_m", "believed_offset_m"):
+        v = np.array([r.get(key, np.nan) for r in rows], float)
+        for tag, sel in (("won", won), ("lost", ~won)):
+            out[f"{tag}_{key}"] = float(np.nanmean(v[sel])) if np.isfinite(v[sel]).any() else None
+    return out
 
 
 def summarize(rows: list[dict[str, Any]], tolerance: float) -> dict[str, Any]:
@@ -89,7 +133,7 @@ def summarize(rows: list[dict[str, Any]], tolerance: float) -> dict[str, Any]:
             "failures_unwinnable": int((~won & lost).sum()),
             "failures_pinned": int((~won & np.array([r.get("pinned", False) for r in rows],
                                                      bool)).sum()),
-            "upper_bound_success": float(1.0 - lost.mean())}
+            "upper_bound_success": float(1.0 - lost.mean()), **_split_means(rows, won)}
 
 
 def main(policy: str | None = None, tracker: str = "oracle", episodes: int = 100,

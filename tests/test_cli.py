@@ -102,6 +102,11 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     assert all(r["mean_floor_m"] >= 0.0 and r["max_floor_m"] >= r["mean_floor_m"] - 1e-12
                for r in res["episodes"])
     assert json.loads((tmp_path / "ff.json").read_text())["summary"] == res["summary"]
+    for r in res["episodes"]:  # on the oracle a follower believes its true slot offset
+        assert r["belief_error_m"] < 1e-5
+        assert abs(r["believed_offset_m"] - r["mean_error_m"]) < 1e-4
+    noisy = fails.main(tracker="noisy-oracle:sigma_m=0.3", episodes=1, robots=3, max_steps=10)
+    assert noisy["episodes"][0]["belief_error_m"] > 0.05
     scripted = fails.main(policy="scripted:escape=1.5", episodes=1, robots=3, max_steps=10)
     assert scripted["policy"] == "scripted:escape=1.5" and len(scripted["episodes"]) == 1
     rows = [{"success": True, "mean_floor_m": 0.0, "max_floor_m": 0.0},
@@ -111,6 +116,7 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     s = fails.summarize(rows, tolerance=0.3)
     assert (s["success_rate"], s["blocked"], s["unwinnable"]) == (0.25, 0.5, 0.25)
     assert (s["failures"], s["failures_blocked"], s["failures_unwinnable"]) == (3, 2, 1)
+    assert s["won_belief_error_m"] is None  # rows without the split: None, not 0
     rows[3]["pinned"] = rows[0]["pinned"] = True  # a won episode's pin is no failure
     assert fails.summarize(rows, tolerance=0.3)["failures_pinned"] == 1
     with pytest.raises(ValueError, match="formation task"):

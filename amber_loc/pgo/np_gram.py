@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["gram_rows", "range_gram", "row_blocks", "COMPILED"]
+__all__ = ["gram_rows", "range_gram", "row_blocks", "COMPILED", "jit"]
 
 
 def _add_row(vals: np.ndarray, cols: np.ndarray, b: int, k: int, h: np.ndarray,
@@ -148,6 +148,9 @@ def _jit(fn: Any) -> Any:
     except RuntimeError:  # pragma: no cover - no writable cache location (read-only install)
         return _njit(cache=False, nogil=True)(fn)
 
+
+jit = _jit
+"""numba's ``njit(cache=True, nogil=True)`` (identity without numba), for kernels elsewhere."""
 
 _add_row = _jit(_add_row)  # first: the kernels below call it by this global name
 _KERNEL: Any = _jit(_gram_rows)

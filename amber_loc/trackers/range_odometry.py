@@ -22,6 +22,10 @@ over its other basins says how sure that choice is.
 ``frames`` frames; :meth:`RangeOdometryWindow.fit` gives, for a reference robot, every other
 robot's pose in the reference's current frame with its quality
 (:class:`~.pgo.PGOTracker` uses it, ``PGOOptions.range_odometry``).
+
+The refinement of every start and the bearing count run as compiled loops where numba is
+installed (:mod:`.range_odometry_kernels`, switch :data:`USE_KERNELS`); :func:`refine_numpy`
+and :func:`bearing_hits_numpy` are the NumPy versions they are tested against.
 """
 
 from __future__ import annotations
@@ -32,9 +36,10 @@ import numpy as np
 
 from amber_env.measurements import MeasurementFrame
 
+from . import range_odometry_kernels as kernels
 from .init import pair_ranges
 
-__all__ = ["RangeOdometryWindow", "PairFit", "fit_pairs"]
+__all__ = ["RangeOdometryWindow", "PairFit", "fit_pairs", "refine_numpy", "bearing_hits_numpy"]
 
 GRID = np.linspace(-np.pi, np.pi, 36, endpoint=False)
 """Start headings :math:`\\psi` of the fit (10 deg apart)."""
@@ -80,9 +85,10 @@ def _residuals(g: np.ndarray, psi: np.ndarray, a: np.ndarray, b: np.ndarray, r: 
     return dist - r[:, None, :], jac
 
 
-def _refine(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float, iterations: int):
-    """Every grid start multilaterated and refined: g, psi, cost (J, M), the Jacobian
-    (J, M, W, 3), the range weights (J, 1, W) and range counts (J,)."""
+def refine_numpy(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float,
+                 iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every grid start multilaterated and refined: g, psi, cost (J, M). The reference
+    version of the compiled :func:`.range_odometry_kernels.refine_starts`."""
     ok = np.isfinite(r)
     rr = np.where(ok, r, 0.0)
     count = ok.sum(1)
@@ -110,8 +116,27 @@ def _refine(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float, iteration
         step = np.linalg.solve(h, -gr[..., None])[..., 0]
         g = g + step[..., 0] + 1j * step[..., 1]
         psi = np.angle(np.exp(1j * (psi + step[..., 2])))
-    e, jac = _residuals(g, psi, a, b, rr)
-    return g, psi, _huber_cost(e, wgt, huber), jac, wgt, count
+    e, _ = _residuals(g, psi, a, b, rr)
+    return g, psi, _huber_cost(e, wgt, huber)
+
+
+USE_KERNELS = True
+"""Run the compiled loops of :mod:`.range_odometry_kernels` where numba is installed (module
+switch for tests and benchmarks; the NumPy versions otherwise)."""
+
+
+def _compiled() -> bool:
+    return USE_KERNELS and kernels.COMPILED
+
+
+def _refine(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float, iterations: int
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """g, psi, cost (J, M) of every grid start (:func:`refine_numpy`, compiled where it can)."""
+    if _compiled():
+        return kernels.refine_starts(a, b, r, GRID, huber, iterations)
+    return refine_numpy(a, b, r, huber, iterations)
+
+
 
 
 def _huber_cost(e: np.ndarray, weight: np.ndarray, huber: float) -> np.ndarray:
@@ -148,6 +173,16 @@ def _pick(g: np.ndarray, psi: np.ndarray, cost: np.ndarray, score: np.ndarray | 
 def bearing_hits(g: np.ndarray, psi: np.ndarray, a: np.ndarray, ya: np.ndarray, b: np.ndarray,
                  yb: np.ndarray, det_ref: np.ndarray, det: np.ndarray,
                  tol: float = float(np.radians(5.0))) -> np.ndarray:
+    """:func:`bearing_hits_numpy`, compiled where it can
+    (:func:`.range_odometry_kernels.hit_counts`)."""
+    if _compiled():
+        return kernels.hit_counts(g, psi, a, ya, b, yb, det_ref, det, tol)
+    return bearing_hits_numpy(g, psi, a, ya, b, yb, det_ref, det, tol)
+
+
+def bearing_hits_numpy(g: np.ndarray, psi: np.ndarray, a: np.ndarray, ya: np.ndarray,
+                       b: np.ndarray, yb: np.ndarray, det_ref: np.ndarray, det: np.ndarray,
+                       tol: float = float(np.radians(5.0))) -> np.ndarray:
     """(J, M) frames of the window in which the reference sees a detection within ``tol`` of
     where start ``(g, psi)`` puts robot j, plus those in which j sees one where it puts the
     reference. ``a`` (J, W) the reference's track per pair; ``ya``, ``yb`` (J, W) heading
@@ -183,16 +218,19 @@ def fit_pairs(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float = 0.2,
     Returns:
         :class:`PairFit`; robots with fewer than 4 ranges get ``rms = inf``.
     """
-    g, psi, cost, jac, wgt, count = _refine(a, b, r, huber, iterations)
+    g, psi, cost = _refine(a, b, r, huber, iterations)
+    ok = np.isfinite(r)
+    count = ok.sum(1)
     rows = np.arange(g.shape[0])[:, None]
     top = np.argsort(cost, 1)[:, :CANDIDATES]  # the least-cost starts only
-    g, psi, cost, jac = g[rows, top], psi[rows, top], cost[rows, top], jac[rows, top]
+    g, psi, cost = g[rows, top], psi[rows, top], cost[rows, top]
     score = None if bearings is None else bearing_hits(g, psi, a, bearings[0], b,
                                                         *bearings[1:])
     best, ratio = _pick(g, psi, cost, score, basin_m, basin_rad, keep)
     rows = rows[:, 0]
     rms = np.where(count >= 4, np.sqrt(2 * cost[rows, best]), np.inf)
-    jb = jac[rows, best] * wgt[rows, 0, :, None]
+    _, jac = _residuals(g[rows, best, None], psi[rows, best, None], a, b, np.where(ok, r, 0.0))
+    jb = jac[:, 0] * ok[..., None]
     info = np.einsum("jwa,jwb->jab", jb, jb) / sigma ** 2 + 1e-9 * np.eye(3)
     hits = np.zeros(rows.size) if score is None else score[rows, best].astype(float)
     return PairFit(g[rows, best], psi[rows, best], rms, ratio.astype(float), count,
