@@ -264,6 +264,18 @@ def _pool(workers: int) -> Any:
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
 
 
+def _robot_counts(robots: Any) -> list[int]:
+    """``robots`` as a list of robot counts (None or empty: [4]); TypeError for anything
+    but a list or tuple of ints (a bare int is the usual slip: ``robots=[4]``)."""
+    if robots is None or (isinstance(robots, (list, tuple)) and not robots):
+        return [4]
+    if not isinstance(robots, (list, tuple)) or not all(
+            isinstance(n, (int, np.integer)) and not isinstance(n, bool) for n in robots):
+        raise TypeError(f"robots={robots!r} must be a list of robot counts (ints), e.g. "
+                        f"robots=[4] or robots=[2, 4, 8]")
+    return [check_int("robots", int(n), 1, what="robots in an evaluation env") for n in robots]
+
+
 def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
              robots: list[int] | None = None, scenario: str = "cluttered_lab", seed: int = 1000,
              max_steps: int | None = None, progress: bool = False,
@@ -282,11 +294,12 @@ def evaluate(policy: str | Path, trackers: list[str], episodes: int = 20,
               "them one by one")
     if not trackers:
         raise ValueError("trackers must name at least one tracker")
+    robots = _robot_counts(robots)
     runner = load_policy(policy)
     workers = min(workers, episodes)
     pool = _pool(workers)
     try:
-        results = _evaluate_all(policy, runner, trackers, episodes, robots or [4], scenario,
+        results = _evaluate_all(policy, runner, trackers, episodes, robots, scenario,
                                 seed, max_steps, progress, env, (pool, workers, lockstep))
     finally:
         if pool is not None:

@@ -305,6 +305,11 @@ def test_evaluate_with_workers_gives_the_serial_results():
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="workers"):
             evaluate("scripted", ["pgo"], workers=bad, **kw)
+    for bad in (4, "4", [4.0], [True]):  # a bare int is the usual slip for robots=[4]
+        with pytest.raises(TypeError, match=r"robots=.* must be a list of robot counts"):
+            evaluate("scripted", ["pgo"], episodes=1, robots=bad)
+    with pytest.raises(ValueError, match=r"robots=0 must be an integer >= 1"):
+        evaluate("scripted", ["pgo"], episodes=1, robots=[0])
 
 
 def test_evaluate_in_lockstep_gives_the_one_by_one_rows():
