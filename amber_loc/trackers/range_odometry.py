@@ -137,8 +137,6 @@ def _refine(a: np.ndarray, b: np.ndarray, r: np.ndarray, huber: float, iteration
     return refine_numpy(a, b, r, huber, iterations)
 
 
-
-
 def _huber_cost(e: np.ndarray, weight: np.ndarray, huber: float) -> np.ndarray:
     """Mean Huber loss over the last axis of residuals ``e``, counting where ``weight`` > 0."""
     ae = np.abs(e)
