@@ -43,7 +43,8 @@ class EpisodeStats:
 def run_episode(runner: Any, env: LocalizationWrapper, seed: int,
                 on_step: Any = None) -> dict[str, float]:
     """One episode from ``reset(seed=seed)``; returns success, return, collisions and rmse_m.
-    ``runner.act(obs, k)`` gives the actions; ``on_step(env)`` runs after every step."""
+    ``runner.act(obs, k)`` gives the actions; ``on_step(env, obs)`` runs after every step
+    with the observations that step returned."""
     obs, _ = env.reset(seed=seed)
     k = env.unwrapped.k
     stats = EpisodeStats()
@@ -51,7 +52,7 @@ def run_episode(runner: Any, env: LocalizationWrapper, seed: int,
         obs, rew, _, _, infos = env.step(runner.act(obs, k))
         stats.add(rew, infos)
         if on_step is not None:
-            on_step(env)
+            on_step(env, obs)
     return stats.result()
 
 

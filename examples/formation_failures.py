@@ -86,23 +86,15 @@ def slot_error_split(obs: dict[str, np.ndarray], truth: dict[str, np.ndarray]
     return np.linalg.norm(seen - true, axis=1), np.linalg.norm(seen, axis=1)
 
 
-def _play(runner: Any, env: Any, seed: int) -> tuple[bool, np.ndarray, np.ndarray]:
-    """One episode from ``reset(seed=seed)``: success at the last step and the last
-    observation's :func:`slot_error_split`."""
-    obs, _ = env.reset(seed=seed)
-    k = env.unwrapped.k
-    infos: dict[str, dict[str, Any]] = {}
-    while env.agents:
-        obs, _, _, _, infos = env.step(runner.act(obs, k))
-    belief, believed = slot_error_split(obs, env.truth_observations)
-    return bool(next(iter(infos.values()), {}).get("success", False)), belief, believed
-
-
 def run(runner: Any, env: Any, seed: int) -> dict[str, Any]:
-    """One episode (:func:`_play`): success, the final mean slot error and floor, whether a
-    follower ends pinned (:func:`pinned`) and the final mean belief error and believed offset
-    (:func:`slot_error_split`)."""
-    success, belief, believed = _play(runner, env, seed)
+    """One episode (:func:`agents.episodes.run_episode`): success, the final mean slot error
+    and floor, whether a follower ends pinned (:func:`pinned`) and the final mean belief
+    error and believed offset (:func:`slot_error_split`)."""
+    from agents.episodes import run_episode
+    last: dict[str, Any] = {}
+    success = bool(run_episode(runner, env, seed,
+                               lambda e, obs: last.update(obs=obs))["success"])
+    belief, believed = slot_error_split(last["obs"], env.truth_observations)
     floor, err = slot_floor(env)
     return {"seed": seed, "success": success, "mean_error_m": float(err.mean()),
             "mean_floor_m": float(floor.mean()), "max_floor_m": float(floor.max()),
