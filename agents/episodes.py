@@ -12,10 +12,11 @@ from typing import Any
 
 import numpy as np
 
+from amber_env.tasks.base import ODOM, OWN
 from amber_loc.lockstep import step_many
 from amber_loc.wrappers import LocalizationWrapper
 
-__all__ = ["EpisodeStats", "run_episode", "run_lockstep", "lockstep_copies"]
+__all__ = ["EpisodeStats", "run_episode", "run_lockstep", "lockstep_copies", "slot_error_split"]
 
 
 class EpisodeStats:
@@ -83,3 +84,16 @@ def run_lockstep(runner: Any, envs: list[LocalizationWrapper], seeds: list[int]
             live = [j for j in live if live_envs[j].agents]
         rows += [s.result() for s in stats]
     return rows
+
+
+def slot_error_split(obs: dict[str, np.ndarray], truth: dict[str, np.ndarray]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per follower (every agent but the first, the leader), from its observation ``obs`` and
+    the one ground truth gives (``truth``, the wrapper's ``truth_observations``): the belief
+    error, the distance between the slot offsets (x-y of the ``target`` block) of the two,
+    and the believed offset, the length of the observed one (m each; (N-1,) each)."""
+    agents = list(obs)[1:]
+    seen = np.array([obs[a][OWN + ODOM:OWN + ODOM + 2] for a in agents], float).reshape(-1, 2)
+    true = np.array([truth[a][OWN + ODOM:OWN + ODOM + 2] for a in agents],
+                    float).reshape(-1, 2)
+    return np.linalg.norm(seen - true, axis=1), np.linalg.norm(seen, axis=1)

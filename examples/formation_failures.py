@@ -10,7 +10,7 @@ reaches the tolerance, and *blocked* when any slot has a floor > 0. A failure is
 when a follower with a free slot ends more than 0.5 m from it, within 0.1 m of a box or wall
 (held against an obstacle between it and its slot). Each episode also splits the followers'
 final slot error into what the tracker puts there and what the controller leaves
-(:func:`slot_error_split`): *belief error*, how far the slot offset in a follower's
+(:func:`agents.episodes.slot_error_split`): *belief error*, how far the slot offset in a follower's
 observation (the ``target`` block, from its tracker view) lies from the one ground truth
 gives, and *believed offset*, how far the follower still is from its slot as it believes
 (the controller's lag). The true error is at most their sum::
@@ -72,25 +72,11 @@ def pinned(env: Any, floor: np.ndarray, err: np.ndarray) -> np.ndarray:
     return (floor == 0.0) & (err > PINNED_ERROR_M) & (gap < PINNED_GAP_M)
 
 
-def slot_error_split(obs: dict[str, np.ndarray], truth: dict[str, np.ndarray]
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Per follower (every agent but the first, the leader), from its observation ``obs`` and
-    the one ground truth gives (``truth``, the wrapper's ``truth_observations``): the belief
-    error, the distance between the slot offsets (x-y of the ``target`` block) of the two,
-    and the believed offset, the length of the observed one (m each; (N-1,) each)."""
-    from amber_env.tasks.base import ODOM, OWN
-    agents = list(obs)[1:]
-    seen = np.array([obs[a][OWN + ODOM:OWN + ODOM + 2] for a in agents], float).reshape(-1, 2)
-    true = np.array([truth[a][OWN + ODOM:OWN + ODOM + 2] for a in agents],
-                    float).reshape(-1, 2)
-    return np.linalg.norm(seen - true, axis=1), np.linalg.norm(seen, axis=1)
-
-
 def run(runner: Any, env: Any, seed: int) -> dict[str, Any]:
     """One episode (:func:`agents.episodes.run_episode`): success, the final mean slot error
     and floor, whether a follower ends pinned (:func:`pinned`) and the final mean belief
-    error and believed offset (:func:`slot_error_split`)."""
-    from agents.episodes import run_episode
+    error and believed offset (:func:`agents.episodes.slot_error_split`)."""
+    from agents.episodes import run_episode, slot_error_split
     last: dict[str, Any] = {}
     success = bool(run_episode(runner, env, seed,
                                lambda e, obs: last.update(obs=obs))["success"])

@@ -76,7 +76,7 @@ def main(episodes: int = 20, seed: int = 3000, tracker: str = "anyamber", robots
     for e in range(episodes):
         clock["t"] = 0
         r = run_episode(runner, env, seed + e,
-                        lambda _w: clock.__setitem__("t", clock["t"] + 1))
+                        lambda _w, _obs: clock.__setitem__("t", clock["t"] + 1))
         success.append(int(r["success"]))
         print(f"seed {seed + e}: success {success[-1]}", flush=True)
     out = {"tracker": tracker, "seed": seed, "episodes": episodes, "success": success,

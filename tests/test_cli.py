@@ -121,6 +121,16 @@ def test_every_example_has_main_and_runs_tiny(tmp_path):
     assert fails.summarize(rows, tolerance=0.3)["failures_pinned"] == 1
     with pytest.raises(ValueError, match="formation task"):
         fails.main(episodes=1, scenario="open_field", max_steps=2)
+    views = _load("formation_views").main(tracker="noisy-oracle:sigma_m=0.3", episodes=1,
+                                          robots=3, max_steps=8)["summary"]
+    assert all(f["median"] > 0.05 for f in views["belief_error_m"])  # 0.3 m noise shows
+    assert all(f["median"] > 0.05 for f in views["leader_position_error_m"])
+    assert all(f["mean"] < 1e-9 for f in views["compare"]["leader_position_error_m"])
+    assert all(f["mean"] == 0.0 for f in views["compare"]["belief_error_m"])  # the oracle
+    assert 0.0 <= views["leader_speed_dev"]["min"] <= views["leader_speed_dev"]["max"] <= 2.0
+    speed = _load("range_odometry_speed").main(tracker="pgo", robots=3, repeats=0,
+                                               equal_steps=20)["equality"]
+    assert speed["checks"] > 0 and speed["max_diff"] < 1e-4
     diag = _load("association_diagnostics")
     rows = diag.main(study="start", scene="lab-los", count=0, frames=6, truth_frames="2")
     assert [r["variant"] for r in rows] == ["truth-first-2", "oracle-start"]
