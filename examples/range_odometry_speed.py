@@ -8,7 +8,8 @@ their NumPy versions. This script, in one process:
    with the switch on and off, the rounds interleaved, and reports the median env steps/s
    of each and their ratio;
 2. steps one scripted episode both ways and reports the largest difference between the
-   trackers' estimates (m), and how many checks ran and how many robots they moved;
+   trackers' estimates (m), how many checks ran and how many robots they moved, and the
+   median time of a check each way (ms);
 3. with ``eval_episodes`` > 0, runs that many ``amber evaluate`` episodes of ``policy`` both
    ways and reports both rows::
 
@@ -19,6 +20,7 @@ their NumPy versions. This script, in one process:
 from __future__ import annotations
 
 import argparse
+import time
 from typing import Any
 from unittest import mock
 
@@ -68,28 +70,44 @@ def _estimates(tracker: str, robots: int, steps: int, seed: int) -> np.ndarray:
     return np.array(poses)
 
 
-def equality(tracker: str, robots: int, steps: int, seed: int = 11) -> dict[str, Any]:
-    """Largest estimate difference (m or rad) between the two ways over one scripted
-    episode, and the checks and replacements of the loops' run."""
-    counts = {"checks": 0, "replacements": 0}
+def _instrumented(use: bool, tracker: str, robots: int, steps: int, seed: int
+                  ) -> tuple[np.ndarray, list[float], int]:
+    """:func:`_estimates` with the switch at ``use``, the ms of every check and the robots
+    the checks moved."""
     fit, update = ro.RangeOdometryWindow.fit, ro.RangeOdometryCheck.update
+    ms: list[float] = []
+    moved = [0]
 
-    def counted_fit(self: Any, *a: Any, **k: Any) -> Any:
-        counts["checks"] += 1
-        return fit(self, *a, **k)
+    def timed_fit(self: Any, *a: Any, **k: Any) -> Any:
+        t0 = time.perf_counter()
+        out = fit(self, *a, **k)
+        ms.append(1e3 * (time.perf_counter() - t0))
+        return out
 
     def counted_update(self: Any, *a: Any, **k: Any) -> Any:
-        moved = update(self, *a, **k)
-        counts["replacements"] += len(moved)
-        return moved
+        out = update(self, *a, **k)
+        moved[0] += len(out)
+        return out
 
-    with mock.patch.object(ro.RangeOdometryWindow, "fit", counted_fit), \
+    with mock.patch.object(ro.RangeOdometryWindow, "fit", timed_fit), \
             mock.patch.object(ro.RangeOdometryCheck, "update", counted_update):
-        fast = _switched(True, _estimates, tracker, robots, steps, seed)
-    slow = _switched(False, _estimates, tracker, robots, steps, seed)
-    diff = np.abs(fast - slow).reshape(len(fast), -1) if steps else np.zeros((0, 1))
+        poses = _switched(use, _estimates, tracker, robots, steps, seed)
+    return poses, ms, moved[0]
+
+
+def equality(tracker: str, robots: int, steps: int, seed: int = 11) -> dict[str, Any]:
+    """Largest estimate difference (m or rad) between the two ways over one scripted
+    episode, the checks and replacements of the loops' run, and the median ms of a check
+    (:meth:`~amber_loc.trackers.range_odometry.RangeOdometryWindow.fit`) each way."""
+    runs = {key: _instrumented(use, tracker, robots, steps, seed)
+            for key, use in (("kernels", True), ("numpy", False))}
+    diff = np.abs(runs["kernels"][0] - runs["numpy"][0]).reshape(steps, -1) if steps \
+        else np.zeros((0, 1))
     return {"steps": steps, "max_diff": float(np.nanmax(diff, initial=0.0)),
-            "steps_over_1e-6": int((np.nanmax(diff, 1, initial=0.0) > 1e-6).sum()), **counts}
+            "steps_over_1e-6": int((np.nanmax(diff, 1, initial=0.0) > 1e-6).sum()),
+            "checks": len(runs["kernels"][1]), "replacements": runs["kernels"][2],
+            **{f"check_ms_{key}": float(np.median(r[1])) if r[1] else None
+               for key, r in runs.items()}}
 
 
 def evaluations(policy: str, episodes: int, seed: int) -> dict[str, Any]:
