@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -43,12 +44,28 @@ def _cmd_bench_pgo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _prior_noise(text: str | None):
+    """'0.2,2' -> PriorNoise(0.2 m, 2 deg, the bench's AR(1) correlation); None: the bench's."""
+    from amber_loc.matching.data import BENCH_NOISE, PriorNoise
+    if text is None:
+        return BENCH_NOISE
+    parts = _split(text)
+    try:
+        pos, deg = (float(x) for x in parts)
+    except ValueError:
+        raise ValueError(f"--prior-noise={text!r} is not allowed; allowed: 'POS_M,YAW_DEG', "
+                         f"e.g. '0.1,1' (the default)") from None
+    return PriorNoise(pos, float(math.radians(deg)), BENCH_NOISE.corr)
+
+
 def _cmd_bench_matching(args: argparse.Namespace) -> int:
-    from amber_loc.matching.bench import METHODS, run_matching_bench
+    from amber_loc.matching.bench import BENCH_SEEDS, METHODS, run_matching_bench
     methods = _split(args.methods) or list(METHODS)
     robots = [int(x) for x in _split(args.robots)] or [4, 8, 12, 16]
     res = run_matching_bench(methods=methods, robots=robots, checkpoint=args.checkpoint,
-                             quick=args.quick, extras=not args.no_extras)
+                             quick=args.quick, extras=not args.no_extras,
+                             noise=_prior_noise(args.prior_noise),
+                             seeds=[int(x) for x in _split(args.seeds)] or BENCH_SEEDS)
     _write_json(res, args.json)
     return 0
 
@@ -187,6 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--robots", default=None, help="comma list (default: 4,8,12,16)")
     bm.add_argument("--no-extras", action="store_true",
                     help="skip the Sinkhorn sweep and the tight-prior rows")
+    bm.add_argument("--prior-noise", default=None, metavar="POS_M,YAW_DEG",
+                    help="every method's prior noise (default: 0.1,1)")
+    bm.add_argument("--seeds", default=None,
+                    help="comma list of the simulated scenes' seeds (default: 910001,910002)")
     bm.set_defaults(func=_cmd_bench_matching)
     bt = bsub.add_parser("tracker", help="AnyAmber ms per module and frame (Table IV)")
     bt.add_argument("--json", default=None)

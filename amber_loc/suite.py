@@ -12,8 +12,8 @@ Methods: ``oracle`` (ground truth), ``ekf`` (per-robot map-frame EKF with anchor
 relative information-form EKF without), ``pgo`` (nearest-neighbour
 bearing association), ``pgo-truth`` (PGO with the ground-truth association: an upper bound for
 the association step), ``pgo-<matcher>`` (PGO with a matcher of :mod:`amber_loc.matching`:
-``handcraft@0.9``, ``likelihood``, ``gnn-win1``, ``tgnn-compact-win3``; ``pgo`` itself uses
-handcraft @ 0.99).
+``handcraft@0.9``, ``likelihood``, ``gnn-win1``, ``tgnn-compact-win3``, and the last two with
+``+track``, :mod:`amber_loc.matching.track`; ``pgo`` itself uses handcraft @ 0.99).
 """
 
 from __future__ import annotations
@@ -75,7 +75,8 @@ METHODS: dict[str, tuple[MethodFactory, Callable[[Sequence], bool]]] = {
     "pgo-joint": (lambda c: PGOTracker(PGOOptions(bias=c.bias, joint_prior="all")),
                   lambda s: int(s.arrays["gt_position"].shape[1]) > 1),
 }
-for _m in ("handcraft@0.9", "likelihood", "gnn-win1", "tgnn-compact-win3"):  # issue 5's
+for _m in ("handcraft@0.9", "likelihood", "gnn-win1", "tgnn-compact-win3",  # issue 5's
+           "likelihood+track", "tgnn-compact-win3+track"):
     METHODS[f"pgo-{_m}"] = ((lambda m: lambda c: PGOTracker(PGOOptions(bias=c.bias,
                                                                        association=m)))(_m),
                             lambda s: bool(s.arrays["bearing_valid"].any()))

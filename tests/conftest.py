@@ -39,3 +39,15 @@ def torch_one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+def bench_prior_scene(robots: int, seed: int, frames: int, noise_seed: int):
+    """A cluttered matching scene with the bench's prior: (sequence, (T, N, 4) noisy poses,
+    (N, 4, 4) their diagonal covariance)."""
+    from amber_loc.matching.data import BENCH_NOISE, noisy_poses, simulate_corpus
+    seq = simulate_corpus([(robots, 1.0, seed)], frames)[0]
+    poses = noisy_poses(seq, BENCH_NOISE, np.random.default_rng(noise_seed))
+    cov = np.zeros((robots, 4, 4))
+    cov[:, [0, 1, 2, 3], [0, 1, 2, 3]] = [BENCH_NOISE.pos_sigma ** 2] * 3 + [
+        BENCH_NOISE.yaw_sigma ** 2]
+    return seq, poses, cov

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from amber_loc.matching.bench import evaluate_matcher
-from amber_loc.matching.data import BENCH_NOISE, noisy_poses, simulate_corpus
+from amber_loc.matching.data import simulate_corpus
 from amber_loc.matching.joint import JointMatcher, JointRefine, _linearize, joint_correction
 from amber_loc.matching.matcher import (
     HandcraftMatcher,
@@ -16,16 +16,12 @@ from amber_loc.matching.matcher import (
 )
 from amber_loc.problem import to_reference
 
+from conftest import bench_prior_scene
+
 
 @pytest.fixture(scope="module")
 def scene():
-    seq = simulate_corpus([(8, 1.0, 424_242)], 30)[0]
-    poses = noisy_poses(seq, BENCH_NOISE, np.random.default_rng(3))
-    n = seq.num_robots
-    cov = np.zeros((n, 4, 4))
-    cov[:, [0, 1, 2, 3], [0, 1, 2, 3]] = [BENCH_NOISE.pos_sigma ** 2] * 3 + [
-        BENCH_NOISE.yaw_sigma ** 2]
-    return seq, poses, cov
+    return bench_prior_scene(8, 424_242, 30, 3)
 
 
 def _true_bearing_error(poses, frame, labels) -> float:

@@ -84,7 +84,7 @@ def evaluate_matcher(matcher, sequences: Seq[Sequence], noise: PriorNoise = BENC
     return {"precision": prec, "recall": rec, "f1": f1,
             "ms_per_frame": 1e3 * float(np.mean(times)) if times else 0.0,
             "cpu_ms_per_frame": 1e3 * float(np.mean(cpu)) if cpu else 0.0,
-            "detections": pos}
+            "detections": pos, "correct": tp, "wrong": fp}
 
 
 TIGHT_NOISE = PriorNoise(0.02, float(np.radians(0.2)), 0.9)  # authors' training prior yaw
@@ -111,7 +111,8 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
                        frames: int = 150, checkpoint: str | None = None,
                        sinkhorn_iters: Seq[int] = (1, 3, 10, 30, 100),
                        sweep_robots: Seq[int] = (8, 16), quick: bool = False,
-                       extras: bool = True) -> dict:
+                       extras: bool = True, noise: PriorNoise = BENCH_NOISE,
+                       seeds: Seq[int] = BENCH_SEEDS) -> dict:
     """The benchmark; returns ``{"results": [...], "sinkhorn": [...], "settings": {...}}``.
 
     ``results`` rows: method, dataset, robots, precision, recall, f1, ms_per_frame (and the
@@ -119,13 +120,17 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
     Sinkhorn iterations on the simulated scenes with ``sweep_robots`` robots. ``quick``: 40
     frames, one seed, 60 s of MRCLAM, 8 and 16 robots, iterations (3, 10, 100). ``extras=False``
     skips the Sinkhorn sweep and the tight-prior rows (a timing run of a few methods).
+    ``noise``: every method's prior noise on every dataset (default :data:`~.data.BENCH_NOISE`;
+    the tight-prior rows keep :data:`TIGHT_NOISE`); ``seeds``: of the simulated scenes (default
+    :data:`BENCH_SEEDS`; other seeds below ``10**6`` give a validation set disjoint from them
+    and from training's).
     """
     torch.set_num_threads(1)
-    seeds = BENCH_SEEDS
+    seeds = tuple(int(x) for x in seeds)
     mrclam_s = 300.0
     if quick:
         frames, mrclam_s = 40, 60.0
-        seeds = BENCH_SEEDS[:1]  # type: ignore[assignment]
+        seeds = seeds[:1]
         robots = [r for r in robots if r in (8, 16)] or list(robots)
         sinkhorn_iters = (3, 10, 100)
     ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
@@ -135,7 +140,7 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
     results = []
     for (dataset, n), seqs in data.items():
         for method in methods:
-            res = evaluate_matcher(make_matcher(method, net=net), seqs)
+            res = evaluate_matcher(make_matcher(method, net=net), seqs, noise)
             results.append({"method": method, "dataset": dataset, "robots": n, **res})
     sweep = []
     if net is not None and extras:
@@ -145,13 +150,13 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
             for it in sinkhorn_iters:
                 m = make_matcher("tgnn-compact-win3", net=net, sinkhorn_iters=int(it),
                                  sinkhorn_tol=0.0)
-                res = evaluate_matcher(m, seqs)
+                res = evaluate_matcher(m, seqs, noise)
                 sweep.append({"method": "tgnn-compact-win3", "dataset": dataset, "robots": n,
                               "sinkhorn_iters": int(it), **res})
     if not quick and net is not None and extras:
         results += run_tight_prior(frames=frames, checkpoint=str(ckpt), seeds=seeds)
     settings = {"frames": frames, "tight_noise": asdict(TIGHT_NOISE), "seeds": list(seeds),
-                "noise": asdict(BENCH_NOISE),
+                "noise": asdict(noise),
                 "checkpoint": str(ckpt), "clutter_rate": 1.0, "mrclam_seconds": mrclam_s,
                 "threads": 1, "network": asdict(net.config) if net is not None else None}
     return {"results": results, "sinkhorn": sweep, "settings": settings}

@@ -12,7 +12,10 @@ match probability (network), the cosine (handcraft) or 1 (truth) of each assigne
 Methods (:data:`METHODS`, :func:`make_matcher`): ``truth``, ``handcraft@<cos>`` (e.g. 0.9,
 0.99), ``likelihood`` (:class:`~amber_loc.matching.likelihood.LikelihoodMatcher`: Hungarian
 assignment of bearing log-likelihood ratios with field of view and occlusion), ``gnn-win1``
-(window 1, split), ``tgnn-{split,seq,compact}-win{3,5}``. All network methods share one
+(window 1, split), ``tgnn-{split,seq,compact}-win{3,5}``; any of them but ``truth`` with
+``+joint`` (:mod:`~amber_loc.matching.joint`: re-associated on the frame's jointly corrected
+prior) or ``+track`` (:mod:`~amber_loc.matching.track`: on a prior fused with the last frame's
+corrected poses). All network methods share one
 trained network (:data:`DEFAULT_CHECKPOINT`); the window and strategy are inference-time
 choices of the same weights (trained with all of them, see :mod:`amber_loc.matching.train`).
 """
@@ -40,7 +43,8 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "matc
 METHODS = ("truth", "handcraft@0.9", "handcraft@0.99", "likelihood", "gnn-win1",
            "tgnn-split-win3", "tgnn-split-win5", "tgnn-seq-win3", "tgnn-seq-win5",
            "tgnn-compact-win3", "tgnn-compact-win5", "likelihood+joint",
-           "tgnn-compact-win3+joint")
+           "tgnn-compact-win3+joint", "likelihood+track", "tgnn-compact-win3+track")
+WRAPPERS = ("+joint", "+track")  # method suffixes: JointMatcher, TrackMatcher
 _STRATEGY = {"split": "split", "seq": "sequential", "compact": "compact"}
 
 
@@ -196,16 +200,19 @@ class NetworkMatcher(Matcher):
 
 def parse_method(method: str) -> tuple[str, dict]:
     """'handcraft@0.99' -> ('handcraft', {cos}); 'tgnn-compact-win3' -> ('network', {strategy,
-    window}); 'gnn-win1'; 'truth'; any of them but 'truth' + '+joint' -> the same with
-    ``{"joint": True}`` (:class:`~.joint.JointMatcher`). ValueError lists the allowed methods."""
-    if method.endswith("+joint"):
-        try:
-            kind, opts = parse_method(method[: -len("+joint")])
-        except ValueError:
-            kind, opts = "truth", {}
-        if kind != "truth" and "joint" not in opts:
-            return kind, {**opts, "joint": True}
-        _not_allowed(method)
+    window}); 'gnn-win1'; 'truth'; any of them but 'truth' + '+joint' or '+track' -> the same
+    with ``{"joint": True}`` (:class:`~.joint.JointMatcher`) or ``{"track": True}``
+    (:class:`~.track.TrackMatcher`), one suffix at most. ValueError lists the allowed
+    methods."""
+    for suffix in WRAPPERS:
+        if method.endswith(suffix):
+            try:
+                kind, opts = parse_method(method[: -len(suffix)])
+            except ValueError:
+                kind, opts = "truth", {}
+            if kind != "truth" and not any(w[1:] in opts for w in WRAPPERS):
+                return kind, {**opts, suffix[1:]: True}
+            _not_allowed(method)
     if method in ("truth", "likelihood"):
         return method, {}
     m = re.fullmatch(r"handcraft@([0-9.]+)", method)
@@ -223,7 +230,7 @@ def parse_method(method: str) -> tuple[str, dict]:
 def _not_allowed(method: str) -> None:
     raise ValueError(f"method={method!r} is not allowed; allowed: {list(METHODS)} "
                      f"(handcraft@<cos>, likelihood, tgnn-<split|seq|compact>-win<1..5>, "
-                     f"each but truth optionally with '+joint')")
+                     f"each but truth optionally with one of {list(WRAPPERS)})")
 
 
 INFERENCE_SINKHORN_ITERS = 30
@@ -242,6 +249,9 @@ def make_matcher(method: str, checkpoint: str | os.PathLike | None = None,
     if opts.pop("joint", False):
         from .joint import JointMatcher
         return JointMatcher(_make(kind, opts, checkpoint, net, overrides))
+    if opts.pop("track", False):
+        from .track import TrackMatcher
+        return TrackMatcher(_make(kind, opts, checkpoint, net, overrides))
     return _make(kind, opts, checkpoint, net, overrides)
 
 

@@ -1,0 +1,174 @@
+"""The matcher as its own filter: priors fused with the last frame's corrected poses
+(amber_loc.matching.track)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from amber_loc.matching.bench import evaluate_matcher
+from amber_loc.matching.data import BENCH_NOISE, prior_bearings, simulate_corpus
+from amber_loc.matching.matcher import (
+    HandcraftMatcher,
+    NetworkMatcher,
+    make_matcher,
+    parse_method,
+)
+from amber_loc.matching.track import (
+    TrackFilter,
+    TrackMatcher,
+    fuse_priors,
+    inflate_by_residuals,
+    rigid_align,
+)
+from amber_loc.problem import to_reference
+
+from conftest import bench_prior_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return bench_prior_scene(8, 525_252, 60, 5)
+
+
+def _moved(poses: np.ndarray, th: float, t: tuple[float, float]) -> np.ndarray:
+    c, s = np.cos(th), np.sin(th)
+    out = poses.copy()
+    out[:, 0] = c * poses[:, 0] - s * poses[:, 1] + t[0]
+    out[:, 1] = s * poses[:, 0] + c * poses[:, 1] + t[1]
+    out[:, 3] = np.angle(np.exp(1j * (poses[:, 3] + th)))
+    return out
+
+
+@pytest.mark.parametrize("n", [2, 3, 9])
+def test_rigid_align_recovers_a_rigid_motion(n):
+    rng = np.random.default_rng(n)
+    src = np.c_[rng.normal(size=(n, 3)) * 3, rng.uniform(-np.pi, np.pi, n)]
+    dst = _moved(src, 0.7, (1.5, -2.0))
+    w = rng.uniform(0.5, 2.0, n)
+    np.testing.assert_allclose(rigid_align(src, dst, w, w), dst, atol=1e-9)
+    # yaw weights alone fix the rotation; positions then follow the centroid
+    np.testing.assert_allclose(rigid_align(src, dst, w, np.zeros(n))[:, 3], dst[:, 3], atol=1e-9)
+    np.testing.assert_array_equal(rigid_align(src, dst, np.zeros(n), np.zeros(n)), src)
+
+
+def test_rigid_align_leaves_every_predicted_bearing_unchanged():
+    rng = np.random.default_rng(0)
+    src = np.c_[rng.normal(size=(6, 3)) * 2, rng.uniform(-np.pi, np.pi, 6)]
+    dst = src + rng.normal(size=src.shape) * 0.3
+    out = rigid_align(src, dst, np.ones(6), np.ones(6))
+    sig = np.full(6, 0.1)
+    a, _, _ = prior_bearings(src, sig, sig)
+    b, _, _ = prior_bearings(out, sig, sig)
+    np.testing.assert_allclose(a, b, atol=1e-9)
+    # and it fits better than not moving at all
+    assert np.linalg.norm(out[:, :2] - dst[:, :2]) < np.linalg.norm(src[:, :2] - dst[:, :2])
+
+
+def test_fuse_priors_against_hand_computed_values_and_the_gate():
+    prior = np.array([[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.5], [2.0, 0.0, 0.0, 0.0]])
+    pcov = np.tile(np.diag([0.04, 0.04, 0.04, 0.01]), (3, 1, 1))
+    carried = prior.copy()
+    carried[0, :2] = [0.1, -0.1]  # 0.5 sigma of the sum: fused
+    carried[1, 0] = 3.0           # 2 m off: gated
+    carried[2] = np.nan           # lost: the prior alone
+    ccov = np.tile(np.diag([0.01, 0.01, 0.01, 0.01]), (3, 1, 1))
+    out, cov, used = fuse_priors(prior, pcov, carried, ccov, gate=16.0)
+    np.testing.assert_array_equal(used, [True, False, False])
+    np.testing.assert_allclose(out[0, :2], [0.08, -0.08])  # 0.04 / 0.05 of the way
+    np.testing.assert_allclose(cov[0, [0, 1, 3], [0, 1, 3]], [0.008, 0.008, 0.005])
+    np.testing.assert_array_equal(out[1:], prior[1:])
+    np.testing.assert_array_equal(cov[1:], pcov[1:])
+
+
+def test_wrong_matches_inflate_what_is_carried(scene):
+    seq, poses, cov = scene
+    frame, truth = seq.frame(0), seq.truth(0)
+    true = np.c_[truth.position, truth.yaw]
+    lab = np.where(frame.bearings.valid, truth.bearing_robot, -2)
+    refine = TrackMatcher(HandcraftMatcher(0.9)).refine
+    right = inflate_by_residuals(frame, true, cov, lab, refine)[:, 0, 0] / cov[:, 0, 0]
+    assert (right >= 1.0).all() and right.max() < 4.0  # camera noise alone: z^2 ~ chi2(1)
+    wrong = lab.copy()
+    obs, det = np.nonzero(lab >= 0)
+    wrong[obs[0], det[0]] = (lab[obs[0], det[0]] + 1) % seq.num_robots or 1
+    bad = inflate_by_residuals(frame, true, cov, wrong, refine)
+    assert bad[obs[0], 0, 0] > 10 * cov[obs[0], 0, 0]
+
+
+def test_track_beats_its_base_on_the_bench_prior():
+    seqs = simulate_corpus([(8, 1.0, 535_353)], 60)
+    base = evaluate_matcher(make_matcher("likelihood"), seqs)
+    track = evaluate_matcher(make_matcher("likelihood+track"), seqs)
+    assert track["f1"] > base["f1"] + 0.03
+
+
+def test_the_prior_frame_does_not_matter(scene):
+    """In every robot's own moving frame (as the trackers' robot-frame views give priors)
+    the association is the map frame's, up to the carried covariances' cross terms."""
+    seq, poses, cov = scene
+    world, moving = make_matcher("likelihood+track"), make_matcher("likelihood+track")
+    same = total = 0
+    for t in range(len(seq)):
+        frame, truth = seq.frame(t), seq.truth(t)
+        a = world.associate(frame, poses[t], cov, truth)
+        b = moving.associate(frame, to_reference(poses[t], poses[t, 3]), cov, truth)
+        same += int((a == b).sum())
+        total += a.size
+    assert same / total > 0.98
+
+
+def test_degenerate_frames_and_restarts(scene):
+    seq, poses, cov = scene
+    m = make_matcher("likelihood+track")
+    f0 = seq.frame(0)
+    empty = dataclasses.replace(f0, bearings=dataclasses.replace(
+        f0.bearings, valid=np.zeros_like(f0.bearings.valid)))
+    assert (m.associate(empty, poses[0], cov) == -2).all()
+    out = m.associate(seq.frame(1), poses[1], None)  # default sigmas
+    assert out.shape == f0.bearings.valid.shape and out.max() < seq.num_robots
+    nan = poses[2].copy()
+    nan[3] = np.nan
+    out = m.associate(seq.frame(2), nan, cov)
+    assert np.isfinite(m._carried[1][np.arange(8) != 3]).all()
+    m.associate(seq.frame(3), poses[3], cov)
+    assert m.last_fused is not None and not m.last_fused[3] and m.last_fused.sum() >= 6
+    late = dataclasses.replace(seq.frame(40), time=seq.frame(3).time + 5.0)
+    m.associate(late, poses[40], cov)  # a gap: nothing carried
+    assert not m.last_fused.any()
+    m.reset()
+    m.associate(seq.frame(0), poses[0], cov)
+    assert not m.last_fused.any()
+
+
+def test_method_ids_and_settings():
+    assert parse_method("tgnn-compact-win3+track") == (
+        "network", {"strategy": "compact", "window": 3, "track": True})
+    m = make_matcher("tgnn-compact-win3+track")
+    assert isinstance(m, TrackMatcher) and isinstance(m.base, NetworkMatcher)
+    assert isinstance(make_matcher("handcraft@0.99+track").base, HandcraftMatcher)
+    for bad in ("truth+track", "likelihood+track+track", "likelihood+joint+track",
+                "likelihood+track+joint"):
+        with pytest.raises(ValueError, match="is not allowed"):
+            parse_method(bad)
+    with pytest.raises(ValueError, match="TrackFilter.gate"):
+        TrackFilter(gate=0.0)
+
+
+def test_bench_prior_noise_option():
+    from amber.cli import _prior_noise
+    from amber_loc.matching.bench import run_matching_bench
+    from amber_loc.matching.data import PriorNoise
+    with pytest.raises(ValueError, match="--prior-noise='0.2' is not allowed"):
+        _prior_noise("0.2")
+    tight = _prior_noise("0.02,0.2")
+    assert tight == PriorNoise(0.02, float(np.radians(0.2)), BENCH_NOISE.corr)
+    kw = dict(methods=("handcraft@0.99",), robots=(4,), quick=True, extras=False)
+    loose = run_matching_bench(**kw)
+    res = run_matching_bench(**kw, noise=tight)
+    assert res["settings"]["noise"]["pos_sigma"] == 0.02
+    f1 = {r["dataset"]: r["f1"] for r in res["results"]}
+    f1_loose = {r["dataset"]: r["f1"] for r in loose["results"]}
+    assert f1["sim-cluttered"] > f1_loose["sim-cluttered"] + 0.05
