@@ -172,3 +172,16 @@ def test_bench_prior_noise_option():
     f1 = {r["dataset"]: r["f1"] for r in res["results"]}
     f1_loose = {r["dataset"]: r["f1"] for r in loose["results"]}
     assert f1["sim-cluttered"] > f1_loose["sim-cluttered"] + 0.05
+
+
+@pytest.mark.parametrize("suffix", ["+track", "+joint"])
+def test_tracker_views_share_one_network(suffix):
+    from amber_loc.suite import scene_case
+    from amber_loc.trackers.pgo import PGOOptions, PGOTracker
+    seq = scene_case("lab-los", 20).test
+    tr = PGOTracker(PGOOptions(association="tgnn-compact-win3" + suffix))
+    tr.reset()
+    for t in range(len(seq)):
+        tr.update(seq.frame(t), seq.truth(t))
+    weights = {id(next(m.base.net.parameters())) for m in tr._matchers.values()}
+    assert len(tr._matchers) >= 2 and len(weights) == 1
