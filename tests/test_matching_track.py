@@ -155,6 +155,8 @@ def test_method_ids_and_settings():
             parse_method(bad)
     with pytest.raises(ValueError, match="TrackFilter.gate"):
         TrackFilter(gate=0.0)
+    with pytest.raises((ValueError, TypeError), match="TrackFilter.inflate"):
+        TrackFilter(inflate=0.0)
 
 
 def test_bench_prior_noise_option():

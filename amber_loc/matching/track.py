@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, flag, num
 from amber_env.geometry import wrap_angle
 from amber_env.measurements import MeasurementFrame
 from amber_loc.problem import REF_MAP
@@ -80,7 +80,7 @@ class TrackFilter(Checked):
     walk_yaw_sigma: float = num(0.5, 0.0, 100.0, lo_open=True)
     gate: float = num(16.0, 0.0, lo_open=True, finite=True)
     max_gap: float = num(1.0, 0.0, 1e6, lo_open=True)
-    inflate: bool = True
+    inflate: bool = flag(True)
     start_frames: int = num(10, 0, 10**6, integer=True)
 
 
