@@ -135,6 +135,9 @@ def test_degenerate_frames_and_restarts(scene):
     assert np.isfinite(m._carried[1][np.arange(8) != 3]).all()
     m.associate(seq.frame(3), poses[3], cov)
     assert m.last_fused is not None and not m.last_fused[3] and m.last_fused.sum() >= 6
+    fused, fcov = m.last_prior  # what the base matcher was given: the prior where not fused
+    np.testing.assert_allclose(fused[3], poses[3][3], atol=1e-12)  # (yaw re-wrapped)
+    assert (fcov[m.last_fused, 0, 0] < cov[m.last_fused, 0, 0]).all()
     late = dataclasses.replace(seq.frame(40), time=seq.frame(3).time + 5.0)
     m.associate(late, poses[40], cov)  # a gap: nothing carried
     assert not m.last_fused.any()

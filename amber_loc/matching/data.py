@@ -119,23 +119,12 @@ class MatchDataset:
     def add_sequence(self, seq: Sequence, noise: PriorNoise, rng: np.random.Generator) -> None:
         """Append every (frame, observer) item of ``seq`` with priors drawn from ``noise``."""
         t, n = len(seq), seq.num_robots
-        self.add_priors(seq, noisy_poses(seq, noise, rng), np.full((t, n), noise.pos_sigma),
-                        np.full((t, n), noise.yaw_sigma))
-
-    def add_priors(self, seq: Sequence, poses: np.ndarray, pos_sigma: np.ndarray,
-                   yaw_sigma: np.ndarray) -> None:
-        """Append every (frame, observer) item of ``seq`` with given priors: ``poses``
-        (T, N, 4) and the per-axis position and yaw sigmas (T, N) each (as
-        :class:`~.matcher.NetworkMatcher` derives them from a covariance)."""
-        t, n = len(seq), seq.num_robots
         k = seq.arrays["bearing_valid"].shape[2]
         if n - 1 > self.r_max or k > self.k_max:
             raise ValueError(f"sequence {seq.name}: N-1={n - 1}, K={k} exceed the dataset's "
                              f"r_max={self.r_max}, k_max={self.k_max}")
-        if poses.shape != (t, n, 4) or pos_sigma.shape != (t, n) or yaw_sigma.shape != (t, n):
-            raise ValueError(f"sequence {seq.name}: priors of shapes {poses.shape}, "
-                             f"{pos_sigma.shape}, {yaw_sigma.shape}; allowed: ({t}, {n}, 4), "
-                             f"({t}, {n}), ({t}, {n})")
+        poses = noisy_poses(seq, noise, rng)
+        ps, ys = np.full(n, noise.pos_sigma), np.full(n, noise.yaw_sigma)
         r, km = self.r_max, self.k_max
         part = {"prior_vec": np.zeros((t, n, r, 3), np.float32),
                 "prior_aux": np.zeros((t, n, r, 2), np.float32),
@@ -144,7 +133,7 @@ class MatchDataset:
                 "cand_mask": np.zeros((t, n, km), bool),
                 "labels": np.full((t, n, km), -1, np.int64)}
         for f in range(t):
-            vec, aux, _ = prior_bearings(poses[f], pos_sigma[f], yaw_sigma[f])
+            vec, aux, _ = prior_bearings(poses[f], ps, ys)
             part["prior_vec"][f, :, : n - 1] = vec
             part["prior_aux"][f, :, : n - 1] = aux
             part["prior_mask"][f, :, : n - 1] = True

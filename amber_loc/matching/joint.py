@@ -132,7 +132,8 @@ def joint_correction(frame, poses: np.ndarray, cov: np.ndarray | None, assoc: np
     h_inv = np.diag(var.reshape(-1))
     for _ in range(opt.iterations):
         e, jac = _linearize(x0 + delta.reshape(n, 3), obs, tgt, meas)
-        spread = np.sqrt(cam2 + ((jac @ h_inv) * jac).sum(1))  # (BLAS: 13x the einsum's)
+        # one BLAS product (a three-operand einsum was several times slower)
+        spread = np.sqrt(cam2 + ((jac @ h_inv) * jac).sum(1))
         z = np.abs(e) / spread
         w = np.where(z <= opt.huber, 1.0, opt.huber / np.maximum(z, 1e-12)) / cam2
         h = info + jac.T @ (w[:, None] * jac)
