@@ -43,7 +43,7 @@ import numpy as np
 from amber_env.checked import Checked, check_int, num
 from amber_env.geometry import wrap_angle
 
-from .matcher import Matcher
+from .matcher import Matcher, WrappedMatcher
 
 __all__ = ["JointRefine", "joint_correction", "JointMatcher", "prior_covariance"]
 
@@ -176,7 +176,7 @@ def _corrected(poses: np.ndarray, cov: np.ndarray, delta: np.ndarray, h_inv: np.
     return out, new
 
 
-class JointMatcher(Matcher):
+class JointMatcher(WrappedMatcher):
     """A matcher whose association is redone on the frame's jointly corrected prior.
 
     Args:
@@ -191,10 +191,6 @@ class JointMatcher(Matcher):
 
     def __repr__(self) -> str:
         return f"JointMatcher(base={self.base!r}, refine={self.refine}, passes={self.passes})"
-
-    def reset(self) -> None:
-        super().reset()
-        self.base.reset()
 
     def associate(self, frame, poses, cov=None, truth=None) -> np.ndarray:
         out = self.base.associate(frame, poses, cov, truth)

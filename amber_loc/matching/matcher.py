@@ -36,8 +36,9 @@ from amber_loc.trackers.pgo import associate_nearest
 
 from .data import BENCH_NOISE, prior_bearings
 
-__all__ = ["METHODS", "DEFAULT_CHECKPOINT", "Matcher", "HandcraftMatcher", "TruthMatcher",
-           "NetworkMatcher", "make_matcher", "parse_method", "INFERENCE_SINKHORN_ITERS"]
+__all__ = ["METHODS", "DEFAULT_CHECKPOINT", "Matcher", "WrappedMatcher", "HandcraftMatcher",
+           "TruthMatcher", "NetworkMatcher", "make_matcher", "parse_method",
+           "INFERENCE_SINKHORN_ITERS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "matching.pt"
 METHODS = ("truth", "handcraft@0.9", "handcraft@0.99", "likelihood", "gnn-win1",
@@ -64,6 +65,22 @@ class Matcher:
     def associate(self, frame: MeasurementFrame, poses: np.ndarray,
                   cov: np.ndarray | None = None, truth: GroundTruth | None = None) -> np.ndarray:
         raise NotImplementedError
+
+
+class WrappedMatcher(Matcher):
+    """A matcher around another one, ``base`` (``+joint``, ``+track``): resetting it resets
+    the base, and ``net`` is the base's network (None for a classical base), so that a
+    tracker's views can share it."""
+
+    base: Matcher
+
+    @property
+    def net(self) -> MatchingNetwork | None:
+        return getattr(self.base, "net", None)
+
+    def reset(self) -> None:
+        super().reset()
+        self.base.reset()
 
 
 class HandcraftMatcher(Matcher):

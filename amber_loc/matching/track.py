@@ -48,7 +48,7 @@ from amber_loc.problem import REF_MAP
 from amber_loc.trackers.init import propagate
 
 from .joint import JointRefine, _edges, _linearize, joint_correction, prior_covariance
-from .matcher import Matcher
+from .matcher import Matcher, WrappedMatcher
 
 __all__ = ["TrackFilter", "TrackMatcher", "rigid_align", "fuse_priors", "inflate_by_residuals"]
 
@@ -154,7 +154,7 @@ def fuse_priors(prior: np.ndarray, pcov: np.ndarray, carried: np.ndarray, ccov: 
     return out, cov, use
 
 
-class TrackMatcher(Matcher):
+class TrackMatcher(WrappedMatcher):
     """A matcher whose prior is fused with the last frame's bearing-corrected poses.
 
     Args:
@@ -179,7 +179,6 @@ class TrackMatcher(Matcher):
 
     def reset(self) -> None:
         super().reset()
-        self.base.reset()
         self._carried, self.last_fused, self.last_prior = None, None, None
 
     def associate(self, frame, poses, cov=None, truth=None) -> np.ndarray:

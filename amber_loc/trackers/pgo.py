@@ -959,8 +959,7 @@ class PGOTracker:
         if v not in self._matchers:
             from ..matching.matcher import make_matcher
             shared = next(iter(self._matchers.values()), None)  # one network for all views
-            net = getattr(shared, "net", None) or getattr(getattr(shared, "base", None), "net",
-                                                          None) or self.matcher_net
+            net = getattr(shared, "net", None) or self.matcher_net
             self._matchers[v] = make_matcher(self.opt.association, net=net)
         return self._matchers[v]
 
