@@ -33,24 +33,20 @@ from amber_env.geometry import wrap_angle
 DEFAULT = "agents/checkpoints/formation_anyamber_dagger_escape.zip"
 
 
-def _body(d: np.ndarray, yaw: float) -> np.ndarray:
-    """A world-frame (2,) offset in a body frame of heading ``yaw``."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-
-
 def leader_in_views(est: Any, position: np.ndarray, yaw: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Per follower i (N-1,): the error of the leader's heading relative to i's (rad,
     wrapped) and of its position in i's body frame (m), in i's own view of ``est`` against
-    the true ``position`` (N, >=2) and ``yaw`` (N,)."""
+    the true ``position`` (N, 3) and ``yaw`` (N,)."""
+    from amber_loc.problem import to_reference
+    true = np.concatenate([np.asarray(position, float)[:, :3], np.asarray(yaw, float)[:, None]],
+                          1)
     dyaw, dpos = [], []
     for i in range(1, len(yaw)):
         v = est.poses[est.view_of(i)]  # (N, 4): x, y, z, yaw in i's view
-        dyaw.append(float(wrap_angle((v[0, 3] - v[i, 3]) - (yaw[0] - yaw[i]))))
-        seen = _body(v[0, :2] - v[i, :2], float(v[i, 3]))
-        true = _body(position[0, :2] - position[i, :2], float(yaw[i]))
-        dpos.append(float(np.linalg.norm(seen - true)))
+        seen, real = to_reference(v[0], v[i]), to_reference(true[0], true[i])
+        dyaw.append(float(wrap_angle(seen[3] - real[3])))
+        dpos.append(float(np.linalg.norm(seen[:2] - real[:2])))
     return np.array(dyaw), np.array(dpos)
 
 

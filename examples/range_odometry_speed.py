@@ -32,11 +32,8 @@ from amber_loc.trackers import range_odometry as ro
 
 def _switched(use: bool, fn: Any, *args: Any) -> Any:
     """``fn(*args)`` with ``USE_KERNELS = use``, restored after."""
-    old, ro.USE_KERNELS = ro.USE_KERNELS, use
-    try:
+    with mock.patch.object(ro, "USE_KERNELS", use):
         return fn(*args)
-    finally:
-        ro.USE_KERNELS = old
 
 
 def rates(tracker: str, robots: int, repeats: int) -> dict[str, Any]:
