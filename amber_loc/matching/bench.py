@@ -84,7 +84,7 @@ def evaluate_matcher(matcher, sequences: Seq[Sequence], noise: PriorNoise = BENC
     return {"precision": prec, "recall": rec, "f1": f1,
             "ms_per_frame": 1e3 * float(np.mean(times)) if times else 0.0,
             "cpu_ms_per_frame": 1e3 * float(np.mean(cpu)) if cpu else 0.0,
-            "detections": pos, "correct": tp, "wrong": fp}
+            "detections": pos}
 
 
 TIGHT_NOISE = PriorNoise(0.02, float(np.radians(0.2)), 0.9)  # authors' training prior yaw
