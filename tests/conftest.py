@@ -1,8 +1,11 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from amber_env import swarm_v0
+from amber_env.measurements import BearingMeasurements
 
 
 def random_actions(env, rng):
@@ -51,3 +54,25 @@ def bench_prior_scene(robots: int, seed: int, frames: int, noise_seed: int):
     cov[:, [0, 1, 2, 3], [0, 1, 2, 3]] = [BENCH_NOISE.pos_sigma ** 2] * 3 + [
         BENCH_NOISE.yaw_sigma ** 2]
     return seq, poses, cov
+
+
+def frame_seeing(seq, vectors):
+    """Frame 0 of ``seq`` with observer 0 seeing ``vectors`` (D, 3) and nobody else anything."""
+    frame = seq.frame(0)
+    n, k = frame.bearings.valid.shape
+    vec, valid = np.zeros((n, k, 3)), np.zeros((n, k), bool)
+    vec[0, : len(vectors)], valid[0, : len(vectors)] = vectors, True
+    return replace(frame, bearings=BearingMeasurements(vec, valid, np.ones(n, bool)))
+
+
+def unit_bearings(deg):
+    a = np.radians(np.atleast_1d(deg))
+    return np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)
+
+
+def poses_ahead(xy):
+    """Observer 0 at the origin facing +x, the others at ``xy`` or far behind it."""
+    poses = np.zeros((6, 4))
+    poses[1:, 0] = -4.0 - np.arange(5)  # behind the camera
+    poses[1: 1 + len(xy), :2] = xy
+    return poses

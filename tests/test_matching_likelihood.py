@@ -14,6 +14,8 @@ from amber_loc.matching.likelihood import CameraModel, LikelihoodMatcher, assign
 from amber_loc.matching.matcher import make_matcher
 from amber_loc.trackers.pgo import PGOOptions, PGOTracker
 
+from conftest import frame_seeing, poses_ahead, unit_bearings
+
 
 @pytest.fixture(scope="module")
 def seq():
@@ -40,33 +42,11 @@ def test_assignment_is_optimal(shape):
         assert np.isclose(score[rows, cols].sum(), _brute(score))
 
 
-def _frame_with(seq, vectors):
-    """Frame 0 of ``seq`` with observer 0 seeing ``vectors`` (D, 3) and nobody else anything."""
-    frame = seq.frame(0)
-    n, k = frame.bearings.valid.shape
-    vec, valid = np.zeros((n, k, 3)), np.zeros((n, k), bool)
-    vec[0, : len(vectors)], valid[0, : len(vectors)] = vectors, True
-    return replace(frame, bearings=BearingMeasurements(vec, valid, np.ones(n, bool)))
-
-
-def _unit(deg):
-    a = np.radians(np.atleast_1d(deg))
-    return np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)
-
-
-def _poses(xy):
-    """Observer 0 at the origin facing +x, the others at ``xy`` or far behind it."""
-    poses = np.zeros((6, 4))
-    poses[1:, 0] = -4.0 - np.arange(5)  # behind the camera
-    poses[1: 1 + len(xy), :2] = xy
-    return poses
-
-
 def test_nearer_robot_hides_the_one_behind(seq):
     """One detection straight ahead, robot 1 at 1 m and robot 2 at 3 m on the same line: the
     far one has the sharper likelihood, but it is hidden; with occlusion off it takes it."""
-    frame = _frame_with(seq, _unit(0.5))
-    poses = _poses([[1.0, 0.0], [3.0, 0.0]])
+    frame = frame_seeing(seq, unit_bearings(0.5))
+    poses = poses_ahead([[1.0, 0.0], [3.0, 0.0]])
     cov = np.tile(np.diag([0.01, 0.01, 0.001, 3e-4]), (6, 1, 1))
     assert LikelihoodMatcher().associate(frame, poses, cov)[0, 0] == 1
     blind = LikelihoodMatcher(CameraModel(robot_radius=0.0))
@@ -74,11 +54,11 @@ def test_nearer_robot_hides_the_one_behind(seq):
 
 
 def test_field_of_view_and_range(seq):
-    frame = _frame_with(seq, _unit(58.0))
+    frame = frame_seeing(seq, unit_bearings(58.0))
     cov = np.tile(np.diag([1e-4, 1e-4, 1e-4, 1e-6]), (6, 1, 1))
-    inside = _poses([[np.cos(np.radians(58)) * 2, np.sin(np.radians(58)) * 2]])
+    inside = poses_ahead([[np.cos(np.radians(58)) * 2, np.sin(np.radians(58)) * 2]])
     assert LikelihoodMatcher().associate(frame, inside, cov)[0, 0] == 1
-    far = _poses([[np.cos(np.radians(58)) * 9, np.sin(np.radians(58)) * 9]])  # beyond 6 m
+    far = poses_ahead([[np.cos(np.radians(58)) * 9, np.sin(np.radians(58)) * 9]])  # beyond 6 m
     assert LikelihoodMatcher().associate(frame, far, cov)[0, 0] == -1
 
 
@@ -88,8 +68,8 @@ def test_observer_correction_undoes_a_common_yaw_error(seq):
     there (the one at 54); the two others' residuals give the yaw error and put it right."""
     az = np.array([0.0, 30.0, 50.0, 54.0])
     xy = 3.0 * np.stack([np.cos(np.radians(az)), np.sin(np.radians(az))], 1)
-    frame = _frame_with(seq, _unit(az[:3]))
-    poses = _poses(xy)
+    frame = frame_seeing(seq, unit_bearings(az[:3]))
+    poses = poses_ahead(xy)
     poses[0, 3] = np.radians(4.0)
     cov = np.tile(np.diag([0.05 ** 2, 0.05 ** 2, 1e-4, np.radians(4.0) ** 2]), (6, 1, 1))
     fixed = LikelihoodMatcher(refine=2).associate(frame, poses, cov)[0, :3]

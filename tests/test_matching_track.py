@@ -11,6 +11,7 @@ import pytest
 from amber_loc.matching.bench import evaluate_matcher
 from amber_loc.matching.data import BENCH_NOISE, prior_bearings, simulate_corpus
 from amber_loc.matching.matcher import (
+    TRACK_GATE_SIGMAS,
     HandcraftMatcher,
     NetworkMatcher,
     make_matcher,
@@ -151,6 +152,10 @@ def test_method_ids_and_settings():
         "network", {"strategy": "compact", "window": 3, "track": True})
     m = make_matcher("tgnn-compact-win3+track")
     assert isinstance(m, TrackMatcher) and isinstance(m.base, NetworkMatcher)
+    assert m.base.net.config.gate_sigmas == TRACK_GATE_SIGMAS  # the fused prior is tight
+    assert make_matcher("tgnn-compact-win3+track", gate_sigmas=None).base.net.config.gate_sigmas \
+        is None
+    assert make_matcher("tgnn-compact-win3").net.config.gate_sigmas is None
     assert isinstance(make_matcher("handcraft@0.99+track").base, HandcraftMatcher)
     for bad in ("truth+track", "likelihood+track+track", "likelihood+joint+track",
                 "likelihood+track+joint"):
@@ -158,6 +163,8 @@ def test_method_ids_and_settings():
             parse_method(bad)
     with pytest.raises(ValueError, match="TrackFilter.gate"):
         TrackFilter(gate=0.0)
+    with pytest.raises((ValueError, TypeError), match="TrackFilter.visibility"):
+        TrackFilter(visibility=1)
     with pytest.raises((ValueError, TypeError), match="TrackFilter.inflate"):
         TrackFilter(inflate=0.0)
 

@@ -124,6 +124,10 @@ class LikelihoodMatcher(Matcher):
         ps, zs, ys = (float(s) for s in default_sigmas)
         self.default_sigmas = (ps, zs, ys)
 
+    @property
+    def models_visibility(self) -> bool:  # type: ignore[override]
+        return True  # field of view always, occlusion with a robot radius
+
     def __repr__(self) -> str:
         return (f"LikelihoodMatcher(camera={self.camera}, planar={self.planar}, "
                 f"refine={self.refine})")

@@ -38,7 +38,7 @@ from .data import BENCH_NOISE, prior_bearings
 
 __all__ = ["METHODS", "DEFAULT_CHECKPOINT", "Matcher", "WrappedMatcher", "HandcraftMatcher",
            "TruthMatcher", "NetworkMatcher", "make_matcher", "parse_method",
-           "INFERENCE_SINKHORN_ITERS"]
+           "INFERENCE_SINKHORN_ITERS", "TRACK_GATE_SIGMAS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "matching.pt"
 METHODS = ("truth", "handcraft@0.9", "handcraft@0.99", "likelihood", "gnn-win1",
@@ -50,9 +50,14 @@ _STRATEGY = {"split": "split", "seq": "sequential", "compact": "compact"}
 
 
 class Matcher:
-    """Interface (and the do-nothing base): see the module docstring."""
+    """Interface (and the do-nothing base): see the module docstring.
+
+    ``models_visibility``: the matcher itself knows that a robot hidden behind a nearer one
+    or out of view shows no detection (``+track`` then skips its visibility check, see
+    :mod:`~amber_loc.matching.visibility`)."""
 
     last_scores: np.ndarray | None = None
+    models_visibility: bool = False
 
     def reset(self) -> None:
         """Forget the history (a new episode)."""
@@ -256,18 +261,28 @@ INFERENCE_SINKHORN_ITERS = 30
 F1 at 30 as at 100 within 0.01 points at 8 and 16 robots, for 9 % less time at 16 robots."""
 
 
+TRACK_GATE_SIGMAS = 8.0
+"""``gate_sigmas`` of a network matcher under ``+track`` unless overridden: the fused prior is
+tight, so a prior with no detection within 8 of its sigmas (at least 2 deg) leaves the
+problem. On the benchmark's and validation scenes F1 is unchanged on average (+0.02 points
+over 9 scene sets) for fewer priors per problem (see the README, session 32)."""
+
+
 def make_matcher(method: str, checkpoint: str | os.PathLike | None = None,
                  net: MatchingNetwork | None = None, **overrides) -> Matcher:
     """A matcher by method id (see :data:`METHODS`); network methods load ``checkpoint``
     (default :data:`DEFAULT_CHECKPOINT`) or use ``net``; ``overrides`` (``sinkhorn_iters``,
     default :data:`INFERENCE_SINKHORN_ITERS`, ``sinkhorn_tol``, ``threshold``, ``gate_deg``,
-    ``gate_sigmas``) change inference settings of the network."""
+    ``gate_sigmas``, under ``+track`` default :data:`TRACK_GATE_SIGMAS`) change inference
+    settings of the network."""
     kind, opts = parse_method(method)
     if opts.pop("joint", False):
         from .joint import JointMatcher
         return JointMatcher(_make(kind, opts, checkpoint, net, overrides))
     if opts.pop("track", False):
         from .track import TrackMatcher
+        if kind == "network":
+            overrides.setdefault("gate_sigmas", TRACK_GATE_SIGMAS)
         return TrackMatcher(_make(kind, opts, checkpoint, net, overrides))
     return _make(kind, opts, checkpoint, net, overrides)
 

@@ -24,7 +24,9 @@ Pipeline (:meth:`TrackMatcher.associate`), per frame:
    distance over the three axes exceeds ``gate`` (then the prior alone: a carried estimate
    that drifted from a lost track must not hold it);
 4. the base matcher's association on the fused prior (in the first ``start_frames`` frames
-   of a start, redone once on the jointly corrected prior, as ``+joint``);
+   of a start, redone once on the jointly corrected prior, as ``+joint``), each checked for
+   detections given to a robot the camera cannot see, hidden or out of view
+   (:func:`~amber_loc.matching.visibility.visibility_check`);
 5. :func:`~amber_loc.matching.joint.joint_correction` of every robot's pose from this
    association's azimuths, each robot's covariance scaled by its variance factor
    (:func:`inflate_by_residuals`), kept for the next frame.
@@ -49,6 +51,7 @@ from amber_loc.trackers.init import propagate
 
 from .joint import JointRefine, _edges, _linearize, joint_correction, prior_covariance
 from .matcher import Matcher, WrappedMatcher
+from .visibility import visibility_check
 
 __all__ = ["TrackFilter", "TrackMatcher", "rigid_align", "fuse_priors", "inflate_by_residuals"]
 
@@ -72,6 +75,10 @@ class TrackFilter(Checked):
             after a gap or a change of robot count), the association is redone once on the
             frame's jointly corrected prior, as ``+joint`` does: the first frames decide what
             the filter starts from.
+        visibility: check every association of the base matcher for detections given to a
+            robot the camera cannot see (hidden behind a nearer one, out of view) while a
+            robot it can see explains them better (:func:`~.visibility.visibility_check`),
+            unless the base models visibility itself (``likelihood``).
     """
 
     vel_sigma: float = num(0.063, 0.0, 10.0, lo_open=True)
@@ -82,6 +89,7 @@ class TrackFilter(Checked):
     max_gap: float = num(1.0, 0.0, 1e6, lo_open=True)
     inflate: bool = flag(True)
     start_frames: int = num(10, 0, 10**6, integer=True)
+    visibility: bool = flag(True)
 
 
 def inflate_by_residuals(frame, est: np.ndarray, ecov: np.ndarray, assoc: np.ndarray,
@@ -187,16 +195,24 @@ class TrackMatcher(WrappedMatcher):
         fused, fcov, carried = self._prior(frame, poses, pcov)
         self._since_start = self._since_start + 1 if carried else 0
         self.last_prior = (fused, fcov)
-        out = self.base.associate(frame, fused, fcov, truth)
+        out = self._base(frame, fused, fcov, truth)
         est, ecov = joint_correction(frame, fused, fcov, out, self.refine)
         if self._since_start < self.filt.start_frames and (out >= 0).any():
             self.base.forget_last()
-            out = self.base.associate(frame, est, ecov, truth)
+            out = self._base(frame, est, ecov, truth)
             est, ecov = joint_correction(frame, fused, fcov, out, self.refine)
         if self.filt.inflate:
             ecov = inflate_by_residuals(frame, est, ecov, out, self.refine)
         self._carried = (float(frame.time), est, ecov)
         self.last_scores = self.base.last_scores
+        return out
+
+    def _base(self, frame: MeasurementFrame, poses: np.ndarray, cov: np.ndarray,
+              truth) -> np.ndarray:
+        """Step 4: the base matcher's association, visibility-checked."""
+        out = self.base.associate(frame, poses, cov, truth)
+        if self.filt.visibility and not self.base.models_visibility:
+            out = visibility_check(frame, poses, cov, out)
         return out
 
     def _prior(self, frame: MeasurementFrame, poses: np.ndarray, pcov: np.ndarray
