@@ -199,7 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     bm = bsub.add_parser("matching", help="bearing association P/R/F1 + ms/frame (Table X)")
     bm.add_argument("--json", default=None)
     bm.add_argument("--quick", action="store_true", help="short sequences, 8 and 16 robots")
-    bm.add_argument("--checkpoint", default=None, help="default: the shipped matching.pt")
+    bm.add_argument("--checkpoint", default=None,
+                    help="every network method's weights (default: the shipped matching.pt, "
+                         "matching_small.pt under +track)")
     bm.add_argument("--methods", default=None, help="comma list (default: every method)")
     bm.add_argument("--robots", default=None, help="comma list (default: 4,8,12,16)")
     bm.add_argument("--no-extras", action="store_true",

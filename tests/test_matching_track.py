@@ -11,9 +11,12 @@ import pytest
 from amber_loc.matching.bench import evaluate_matcher
 from amber_loc.matching.data import BENCH_NOISE, prior_bearings, simulate_corpus
 from amber_loc.matching.matcher import (
+    DEFAULT_CHECKPOINT,
+    TRACK_CHECKPOINT,
     TRACK_GATE_SIGMAS,
     HandcraftMatcher,
     NetworkMatcher,
+    default_checkpoint,
     make_matcher,
     parse_method,
 )
@@ -106,6 +109,25 @@ def test_track_beats_its_base_on_the_bench_prior():
     assert track["f1"] > base["f1"] + 0.03
 
 
+def test_shipped_small_network_under_track_beats_the_network_alone(scene):
+    """The default ``+track`` network (one block) on the bench's prior: well above the
+    default network without the filter (scene of 8 robots, 60 frames)."""
+    seq, poses, cov = scene
+    scores = {}
+    for method in ("tgnn-compact-win3", "tgnn-compact-win3+track"):
+        m = make_matcher(method)
+        tp = pos = fp = 0
+        for t in range(len(seq)):
+            frame, truth = seq.frame(t), seq.truth(t)
+            pred = m.associate(frame, poses[t], cov, truth)
+            lab = np.where(frame.bearings.valid, truth.bearing_robot, -2)
+            tp += int(((pred == lab) & (pred >= 0)).sum())
+            fp += int(((pred != lab) & (pred >= 0)).sum())
+            pos += int((lab >= 0).sum())
+        scores[method] = 2 * tp / (2 * tp + fp + (pos - tp))
+    assert scores["tgnn-compact-win3+track"] > max(0.97, scores["tgnn-compact-win3"] + 0.04)
+
+
 def test_the_prior_frame_does_not_matter(scene):
     """In every robot's own moving frame (as the trackers' robot-frame views give priors)
     the association is the map frame's, up to the carried covariances' cross terms."""
@@ -153,6 +175,12 @@ def test_method_ids_and_settings():
     m = make_matcher("tgnn-compact-win3+track")
     assert isinstance(m, TrackMatcher) and isinstance(m.base, NetworkMatcher)
     assert m.base.net.config.gate_sigmas == TRACK_GATE_SIGMAS  # the fused prior is tight
+    assert m.base.net.config.blocks == 1 and default_checkpoint(
+        "tgnn-compact-win3+track") == TRACK_CHECKPOINT  # the small network
+    assert default_checkpoint("tgnn-compact-win3") == DEFAULT_CHECKPOINT
+    assert default_checkpoint("likelihood+track") is None
+    big = make_matcher("tgnn-compact-win3+track", checkpoint=DEFAULT_CHECKPOINT)
+    assert big.base.net.config.blocks == 2
     assert make_matcher("tgnn-compact-win3+track", gate_sigmas=None).base.net.config.gate_sigmas \
         is None
     assert make_matcher("tgnn-compact-win3").net.config.gate_sigmas is None

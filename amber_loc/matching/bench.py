@@ -32,7 +32,7 @@ from amber_loc.data.sequence import Sequence
 from amber_loc.nn.matching import MatchingNetwork
 
 from .data import BENCH_NOISE, PriorNoise, noisy_poses, simulate_corpus
-from .matcher import DEFAULT_CHECKPOINT, METHODS, make_matcher
+from .matcher import DEFAULT_CHECKPOINT, METHODS, default_checkpoint, make_matcher
 
 __all__ = ["run_matching_bench", "run_tight_prior", "evaluate_matcher", "bench_sequences",
            "markdown_tables", "BENCH_SEEDS", "MRCLAM_DIR", "TIGHT_NOISE"]
@@ -134,15 +134,19 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
         robots = [r for r in robots if r in (8, 16)] or list(robots)
         sinkhorn_iters = (3, 10, 100)
     ckpt = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
-    net = MatchingNetwork.from_checkpoint(ckpt) if any(
-        not m.startswith(("handcraft", "truth", "likelihood")) for m in methods) else None
+    nets = _networks(methods, checkpoint)
+    net = nets.get(ckpt)
     data = bench_sequences(robots, frames, seeds=seeds, mrclam_s=mrclam_s)
     results = []
     for (dataset, n), seqs in data.items():
         for method in methods:
-            res = evaluate_matcher(make_matcher(method, net=net), seqs, noise)
-            results.append({"method": method, "dataset": dataset, "robots": n, **res})
+            path = _checkpoint_of(method, checkpoint)
+            m = make_matcher(method, net=None if path is None else nets[path])
+            results.append({"method": method, "dataset": dataset, "robots": n,
+                            **evaluate_matcher(m, seqs, noise)})
     sweep = []
+    if extras and net is None and any(_checkpoint_of(m, checkpoint) for m in methods):
+        net = nets[ckpt] = MatchingNetwork.from_checkpoint(ckpt)  # the sweep's network
     if net is not None and extras:
         for (dataset, n), seqs in data.items():
             if not dataset.startswith("sim") or n not in sweep_robots:
@@ -157,9 +161,24 @@ def run_matching_bench(methods: Seq[str] = METHODS, robots: Seq[int] = (4, 8, 12
         results += run_tight_prior(frames=frames, checkpoint=str(ckpt), seeds=seeds)
     settings = {"frames": frames, "tight_noise": asdict(TIGHT_NOISE), "seeds": list(seeds),
                 "noise": asdict(noise),
-                "checkpoint": str(ckpt), "clutter_rate": 1.0, "mrclam_seconds": mrclam_s,
+                "checkpoint": str(ckpt), "networks": {str(k): asdict(v.config)
+                                                      for k, v in nets.items()},
+                "clutter_rate": 1.0, "mrclam_seconds": mrclam_s,
                 "threads": 1, "network": asdict(net.config) if net is not None else None}
     return {"results": results, "sinkhorn": sweep, "settings": settings}
+
+
+def _checkpoint_of(method: str, checkpoint: str | None) -> Path | None:
+    """The checkpoint ``method`` runs with (``checkpoint`` for every network method, else
+    each method's default); None for methods without a network."""
+    default = default_checkpoint(method)
+    return None if default is None else (Path(checkpoint) if checkpoint else default)
+
+
+def _networks(methods: Seq[str], checkpoint: str | None) -> dict[Path, MatchingNetwork]:
+    """Each checkpoint the methods run with, loaded once."""
+    paths = {_checkpoint_of(m, checkpoint) for m in methods} - {None}
+    return {p: MatchingNetwork.from_checkpoint(p) for p in paths if p is not None}
 
 
 def markdown_tables(res: dict) -> str:

@@ -16,8 +16,9 @@ assignment of bearing log-likelihood ratios with field of view and occlusion), `
 ``+joint`` (:mod:`~amber_loc.matching.joint`: re-associated on the frame's jointly corrected
 prior) or ``+track`` (:mod:`~amber_loc.matching.track`: on a prior fused with the last frame's
 corrected poses). All network methods share one
-trained network (:data:`DEFAULT_CHECKPOINT`); the window and strategy are inference-time
-choices of the same weights (trained with all of them, see :mod:`amber_loc.matching.train`).
+trained network (:data:`DEFAULT_CHECKPOINT`; under ``+track`` a smaller one of the same
+architecture, :data:`TRACK_CHECKPOINT`); the window and strategy are inference-time choices of
+the same weights (trained with all of them, see :mod:`amber_loc.matching.train`).
 """
 
 from __future__ import annotations
@@ -36,11 +37,16 @@ from amber_loc.trackers.pgo import associate_nearest
 
 from .data import BENCH_NOISE, prior_bearings
 
-__all__ = ["METHODS", "DEFAULT_CHECKPOINT", "Matcher", "WrappedMatcher", "HandcraftMatcher",
-           "TruthMatcher", "NetworkMatcher", "make_matcher", "parse_method",
-           "INFERENCE_SINKHORN_ITERS", "TRACK_GATE_SIGMAS"]
+__all__ = ["METHODS", "DEFAULT_CHECKPOINT", "TRACK_CHECKPOINT", "default_checkpoint", "Matcher",
+           "WrappedMatcher", "HandcraftMatcher", "TruthMatcher", "NetworkMatcher",
+           "make_matcher", "parse_method", "INFERENCE_SINKHORN_ITERS", "TRACK_GATE_SIGMAS"]
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "matching.pt"
+TRACK_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "matching_small.pt"
+"""The network of ``+track`` network methods unless a checkpoint or network is given: the same
+architecture with one (self, cross, seq) block instead of two (3 attention layers), trained by
+the same command (``--blocks 1``). Under ``+track`` the prior is tight and it associates as
+well as the default network on the validation scenes, in 0.6x its time (see the README)."""
 METHODS = ("truth", "handcraft@0.9", "handcraft@0.99", "likelihood", "gnn-win1",
            "tgnn-split-win3", "tgnn-split-win5", "tgnn-seq-win3", "tgnn-seq-win5",
            "tgnn-compact-win3", "tgnn-compact-win5", "likelihood+joint",
@@ -268,14 +274,26 @@ problem. On the benchmark's and validation scenes F1 is unchanged on average (+0
 over 9 scene sets) for fewer priors per problem (see the README, session 32)."""
 
 
+def default_checkpoint(method: str) -> Path | None:
+    """The checkpoint :func:`make_matcher` loads for ``method`` when given none (None: a
+    method without a network)."""
+    kind, opts = parse_method(method)
+    if kind != "network":
+        return None
+    return TRACK_CHECKPOINT if opts.get("track") else DEFAULT_CHECKPOINT
+
+
 def make_matcher(method: str, checkpoint: str | os.PathLike | None = None,
                  net: MatchingNetwork | None = None, **overrides) -> Matcher:
     """A matcher by method id (see :data:`METHODS`); network methods load ``checkpoint``
-    (default :data:`DEFAULT_CHECKPOINT`) or use ``net``; ``overrides`` (``sinkhorn_iters``,
+    (default :data:`DEFAULT_CHECKPOINT`, under ``+track`` :data:`TRACK_CHECKPOINT`) or use
+    ``net``; ``overrides`` (``sinkhorn_iters``,
     default :data:`INFERENCE_SINKHORN_ITERS`, ``sinkhorn_tol``, ``threshold``, ``gate_deg``,
     ``gate_sigmas``, under ``+track`` default :data:`TRACK_GATE_SIGMAS`) change inference
     settings of the network."""
     kind, opts = parse_method(method)
+    if opts.get("track") and kind == "network" and checkpoint is None and net is None:
+        checkpoint = TRACK_CHECKPOINT
     if opts.pop("joint", False):
         from .joint import JointMatcher
         return JointMatcher(_make(kind, opts, checkpoint, net, overrides))
