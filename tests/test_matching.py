@@ -298,6 +298,15 @@ def test_tiny_training_lowers_loss(toy, tmp_path):
     assert again.config == net.config and 0.0 < net.config.threshold < 1.0
 
 
+def test_train_heading_noise_option():
+    """``max_yaw_deg`` (the prior's heading noise range) is checked and reaches the CLI."""
+    from amber_loc.matching.train import _parser
+    a = _parser().parse_args(["--out", "x.pt", "--max-yaw-deg", "15"])
+    assert a.max_yaw_deg == 15.0 and TrainConfig().max_yaw_deg == 5.0
+    with pytest.raises(ValueError, match="TrainConfig.max_yaw_deg"):
+        TrainConfig(max_yaw_deg=90.0)
+
+
 def test_checkpoint_round_trip(tmp_path, toy):
     _, ds = toy
     net = _net(dim=16, blocks=1, heads=2)

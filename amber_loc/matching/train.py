@@ -3,9 +3,10 @@
 ``python -m amber_loc.matching.train --out amber_loc/checkpoints/matching.pt --seed 0``
 
 Data: ``sequences`` cluttered-lab rollouts (:func:`~.data.cluttered_scene`) with 4-16 robots,
-clutter rate U(0.3, 2.0), prior noise per sequence U(0.02, 0.3) m and U(0.2, 5) deg
-(:class:`~.data.PriorNoise`, AR(1) 0.9), plus ``val_sequences`` for validation; all seeds drawn
-from ``[10**6, 2**31)`` by the run's generator (the benchmark uses 910_000 + ...).
+clutter rate U(0.3, 2.0), prior noise per sequence U(0.02, 0.3) m and U(0.2, ``max_yaw_deg``)
+deg (default 5; :class:`~.data.PriorNoise`, AR(1) 0.9), plus ``val_sequences`` for
+validation; all seeds drawn from ``[10**6, 2**31)`` by the run's generator (the benchmark uses
+910_000 + ...).
 
 Loop: Adam (lr, weight decay, cosine decay to 0.1 lr); every step one batch with a window
 drawn from {1, 3, 5} and the summed eq.-4 losses of the split, compact and sequential
@@ -62,6 +63,7 @@ class TrainConfig(Checked):
     val_batches: int = num(6, 0, integer=True)
     time_limit_s: float = 1180.0
     cosine: bool = True
+    max_yaw_deg: float = num(5.0, 0.2, 57.0)
 
     def _check(self) -> None:
         if not 2 <= self.min_robots <= self.max_robots <= R_MAX + 1:
@@ -81,7 +83,7 @@ def build_datasets(cfg: TrainConfig, rng: np.random.Generator) -> tuple[MatchDat
                  for _ in range(count)]
         for seq in simulate_corpus(specs, cfg.frames):
             noise = PriorNoise(float(rng.uniform(0.02, 0.3)),
-                               float(np.radians(rng.uniform(0.2, 5.0))), 0.9)
+                               float(np.radians(rng.uniform(0.2, cfg.max_yaw_deg))), 0.9)
             ds.add_sequence(seq, noise, rng)
         return ds.finalize()
     return make(cfg.sequences), make(cfg.val_sequences)
