@@ -307,6 +307,20 @@ def test_train_heading_noise_option():
         TrainConfig(max_yaw_deg=90.0)
 
 
+def test_train_camera_variation_option():
+    """``vary_camera`` (off by default) gives training scenes other cameras."""
+    from amber_loc.matching.data import cluttered_scene
+    from amber_loc.matching.train import _parser
+    assert TrainConfig().vary_camera is False
+    assert _parser().parse_args(["--out", "x.pt", "--vary-camera", "true"]).vary_camera is True
+    cam = cluttered_scene(4, camera=(180.0, 10.0)).env.camera
+    assert (cam.fov_h_deg, cam.max_range) == (180.0, 10.0)
+    base = cluttered_scene(4).env.camera
+    assert (base.fov_h_deg, base.max_range) == (120.0, 6.0)
+    seq = simulate_corpus([(4, 0.5, 99, (300.0, 12.0))], 5)[0]
+    assert seq.frame(0).layout.camera_fov_deg == 300.0
+
+
 def test_checkpoint_round_trip(tmp_path, toy):
     _, ds = toy
     net = _net(dim=16, blocks=1, heads=2)

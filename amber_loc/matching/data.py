@@ -180,18 +180,25 @@ class MatchDataset:
 
 
 def cluttered_scene(num_robots: int, clutter_rate: float = 1.0, max_detections: int = 16,
-                    name: str | None = None, obstacles: int = 4) -> SceneConfig:
+                    name: str | None = None, obstacles: int = 4,
+                    camera: tuple[float, float] | None = None) -> SceneConfig:
     """The cluttered lab (``configs/scenarios/cluttered_lab.yaml``: 10 x 10 m, random boxes,
-    120 deg camera to 6 m) with ``num_robots`` robots on tiled waypoint paths and
-    Poisson(``clutter_rate``) false detections per frame and camera."""
+    120 deg camera to 6 m, or ``camera`` = (field of view deg, range m)) with ``num_robots``
+    robots on tiled waypoint paths and Poisson(``clutter_rate``) false detections per frame
+    and camera."""
+    cam: dict = {"max_detections": max_detections, "clutter_rate": clutter_rate}
+    if camera is not None:
+        cam.update(fov_h_deg=float(camera[0]), max_range=float(camera[1]))
     return scene_from_dict({
         "name": name or f"cluttered-{num_robots}",
         "scenario": "cluttered_lab",
         "env": {"num_robots": num_robots, "world": {"random_obstacles": obstacles},
-                "camera": {"max_detections": max_detections, "clutter_rate": clutter_rate}},
+                "camera": cam},
         "trajectory": {"kind": "waypoints", "layout": "tiled"}})
 
 
-def simulate_corpus(specs: Iterable[tuple[int, float, int]], frames: int) -> list[Sequence]:
-    """Roll out ``(num_robots, clutter_rate, seed)`` cluttered scenes of ``frames`` frames."""
-    return [rollout(cluttered_scene(n, c), int(seed), frames).sequence for n, c, seed in specs]
+def simulate_corpus(specs: Iterable[tuple], frames: int) -> list[Sequence]:
+    """Roll out ``(num_robots, clutter_rate, seed)`` cluttered scenes of ``frames`` frames
+    (a fourth item, (fov deg, range m), sets the camera; see :func:`cluttered_scene`)."""
+    return [rollout(cluttered_scene(sp[0], sp[1], camera=sp[3] if len(sp) > 3 else None),
+                    int(sp[2]), frames).sequence for sp in specs]

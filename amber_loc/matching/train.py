@@ -64,6 +64,7 @@ class TrainConfig(Checked):
     time_limit_s: float = 1180.0
     cosine: bool = True
     max_yaw_deg: float = num(5.0, 0.2, 57.0)
+    vary_camera: bool = False
 
     def _check(self) -> None:
         if not 2 <= self.min_robots <= self.max_robots <= R_MAX + 1:
@@ -78,9 +79,12 @@ def build_datasets(cfg: TrainConfig, rng: np.random.Generator) -> tuple[MatchDat
     """Simulate and featurize the training and validation sequences."""
     def make(count: int) -> MatchDataset:
         ds = MatchDataset(R_MAX, K_MAX)
-        specs = [(int(rng.integers(cfg.min_robots, cfg.max_robots + 1)),
-                  float(rng.uniform(0.3, 2.0)), int(rng.integers(10**6, 2**31)))
-                 for _ in range(count)]
+        specs: list[tuple] = [(int(rng.integers(cfg.min_robots, cfg.max_robots + 1)),
+                               float(rng.uniform(0.3, 2.0)), int(rng.integers(10**6, 2**31)))
+                              for _ in range(count)]
+        if cfg.vary_camera:  # drawn after the scene specs: the default data stay the same
+            specs = [sp + ((float(rng.uniform(90.0, 360.0)), float(rng.uniform(4.0, 12.0))),)
+                     for sp in specs]
         for seq in simulate_corpus(specs, cfg.frames):
             noise = PriorNoise(float(rng.uniform(0.02, 0.3)),
                                float(np.radians(rng.uniform(0.2, cfg.max_yaw_deg))), 0.9)
