@@ -112,19 +112,9 @@ def test_track_beats_its_base_on_the_bench_prior():
 def test_shipped_small_network_under_track_beats_the_network_alone(scene):
     """The default ``+track`` network (one block) on the bench's prior: well above the
     default network without the filter (scene of 8 robots, 60 frames)."""
-    seq, poses, cov = scene
-    scores = {}
-    for method in ("tgnn-compact-win3", "tgnn-compact-win3+track"):
-        m = make_matcher(method)
-        tp = pos = fp = 0
-        for t in range(len(seq)):
-            frame, truth = seq.frame(t), seq.truth(t)
-            pred = m.associate(frame, poses[t], cov, truth)
-            lab = np.where(frame.bearings.valid, truth.bearing_robot, -2)
-            tp += int(((pred == lab) & (pred >= 0)).sum())
-            fp += int(((pred != lab) & (pred >= 0)).sum())
-            pos += int((lab >= 0).sum())
-        scores[method] = 2 * tp / (2 * tp + fp + (pos - tp))
+    seqs = [scene[0]]
+    scores = {m: evaluate_matcher(make_matcher(m), seqs)["f1"]
+              for m in ("tgnn-compact-win3", "tgnn-compact-win3+track")}
     assert scores["tgnn-compact-win3+track"] > max(0.97, scores["tgnn-compact-win3"] + 0.04)
 
 

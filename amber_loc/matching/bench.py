@@ -177,8 +177,8 @@ def _checkpoint_of(method: str, checkpoint: str | None) -> Path | None:
 
 def _networks(methods: Seq[str], checkpoint: str | None) -> dict[Path, MatchingNetwork]:
     """Each checkpoint the methods run with, loaded once."""
-    paths = {_checkpoint_of(m, checkpoint) for m in methods} - {None}
-    return {p: MatchingNetwork.from_checkpoint(p) for p in paths if p is not None}
+    paths = {p for m in methods if (p := _checkpoint_of(m, checkpoint)) is not None}
+    return {p: MatchingNetwork.from_checkpoint(p) for p in paths}
 
 
 def markdown_tables(res: dict) -> str:

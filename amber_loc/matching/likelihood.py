@@ -51,7 +51,7 @@ from amber_loc.problem import to_reference
 
 from .matcher import Matcher
 
-__all__ = ["CameraModel", "LikelihoodMatcher"]
+__all__ = ["CameraModel", "LikelihoodMatcher", "view_and_hiding"]
 
 _BIG = 1e6
 _MIN_RANGE = 0.05
@@ -192,13 +192,8 @@ class LikelihoodMatcher(Matcher):
     def _detect_prob(self, az: np.ndarray, r: np.ndarray, saz: np.ndarray, half: float,
                      rng_max: float) -> np.ndarray:
         """(R,) chance each prior is detected: in view, in range, not hidden by a nearer one."""
-        p = self.camera.detect_prob * ndtr((half - np.abs(az)) / saz) * (r < rng_max)
-        if self.camera.robot_radius > 0 and r.size > 1:
-            width = np.arcsin(np.clip(self.camera.robot_radius / r, 0.0, 1.0))  # of occluder m
-            gap = np.abs(wrap_angle(az[:, None] - az[None, :]))  # (j, m)
-            spread = np.sqrt(saz[:, None] ** 2 + saz[None, :] ** 2)
-            hide = ndtr((width[None, :] - gap) / spread) * (r[None, :] < r[:, None])
-            p = p * np.prod(1.0 - hide, axis=1)
+        in_view, hide = view_and_hiding(az, r, saz, self.camera.robot_radius, half, rng_max)
+        p = self.camera.detect_prob * in_view * np.prod(1.0 - hide, axis=-1)
         return np.clip(p, 1e-9, 1 - 1e-9)
 
     def _clutter_loglik(self, det_el: np.ndarray, half: float) -> np.ndarray:
@@ -217,6 +212,22 @@ class LikelihoodMatcher(Matcher):
         w = 1.0 / (np.minimum(tgt_pos ** 2 / r ** 2, 1.0) + cam ** 2)
         info = jac.T @ (w[:, None] * jac) + np.diag([obs_pos ** -2, obs_pos ** -2, obs_yaw ** -2])
         return np.linalg.solve(info, jac.T @ (w * -res))
+
+
+def view_and_hiding(az: np.ndarray, r: np.ndarray, sigma: np.ndarray, radius: float,
+                    half_fov: float, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """The visibility terms of ``p_j`` (module docstring) for priors at azimuth ``az``, range
+    ``r`` and azimuth sigma ``sigma`` (..., R): the chance ``in_view`` (..., R) that prior j lies
+    in the field of view and range, and ``hide`` (..., R, R), ``hide[..., j, m]`` the chance
+    ``q_mj`` that the nearer prior m (radius ``radius``; 0: nobody hides) hides j."""
+    in_view = ndtr((half_fov - np.abs(az)) / sigma) * (r < max_range)
+    if radius <= 0 or r.shape[-1] < 2:
+        return in_view, np.zeros(az.shape + az.shape[-1:])
+    width = np.arcsin(np.clip(radius / r, 0.0, 1.0))  # of occluder m
+    gap = np.abs(wrap_angle(az[..., :, None] - az[..., None, :]))  # (j, m)
+    spread = np.sqrt(sigma[..., :, None] ** 2 + sigma[..., None, :] ** 2)
+    hide = ndtr((width[..., None, :] - gap) / spread) * (r[..., None, :] < r[..., :, None])
+    return in_view, hide
 
 
 def _loglik(err: np.ndarray, sigma: np.ndarray) -> np.ndarray:

@@ -292,8 +292,8 @@ def make_matcher(method: str, checkpoint: str | os.PathLike | None = None,
     ``gate_sigmas``, under ``+track`` default :data:`TRACK_GATE_SIGMAS`) change inference
     settings of the network."""
     kind, opts = parse_method(method)
-    if opts.get("track") and kind == "network" and checkpoint is None and net is None:
-        checkpoint = TRACK_CHECKPOINT
+    if checkpoint is None and net is None:
+        checkpoint = default_checkpoint(method)
     if opts.pop("joint", False):
         from .joint import JointMatcher
         return JointMatcher(_make(kind, opts, checkpoint, net, overrides))
@@ -314,7 +314,8 @@ def _make(kind: str, opts: dict, checkpoint, net, overrides: dict) -> Matcher:
         from .likelihood import LikelihoodMatcher
         return LikelihoodMatcher()
     if net is None:
-        path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+        assert checkpoint is not None  # make_matcher fills in the method's default
+        path = Path(checkpoint)
         if not path.is_file():
             raise FileNotFoundError(f"matching checkpoint {path} not found; train one with "
                                     f"python -m amber_loc.matching.train --out {path}")

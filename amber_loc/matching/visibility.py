@@ -33,11 +33,10 @@ radius :math:`\rho`, the camera noise and the fallbacks from
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import ndtr
 
 from amber_env.geometry import wrap_angle
 
-from .likelihood import CameraModel
+from .likelihood import CameraModel, view_and_hiding
 
 __all__ = ["visibility_check", "visibility"]
 
@@ -70,15 +69,12 @@ def visibility(poses: np.ndarray, cov: np.ndarray, camera: CameraModel, half_fov
     cam2 = np.radians(camera.noise_deg) ** 2
     s2 = (np.minimum((var[:, None] + var[None, :]) / rng ** 2, 1.0)
           + np.clip(cov[:, 3, 3], 1e-10, None)[:, None] + cam2)
-    width = np.arcsin(np.clip(camera.robot_radius / rng, 0.0, 1.0))  # (i, m)
-    gap = np.abs(wrap_angle(az[:, :, None] - az[:, None, :]))  # (i, j, m)
-    spread = np.sqrt(s2[:, :, None] + s2[:, None, :])
-    hide = ndtr((width[:, None, :] - gap) / spread) * (rng[:, None, :] < rng[:, :, None])
+    in_view, hide = view_and_hiding(az, rng, np.sqrt(s2), camera.robot_radius, half_fov,
+                                    max_range)  # per observer i: (i, j), (i, j, m)
     eye = np.eye(n, dtype=bool)
     hide[np.broadcast_to(eye[:, None, :], hide.shape)] = 0.0  # the observer hides nobody
     hide[np.broadcast_to(eye[:, :, None], hide.shape)] = 0.0
-    shown = ndtr((half_fov - np.abs(az)) / np.sqrt(s2)) * (rng < max_range)
-    shown = shown * np.prod(1.0 - hide, axis=2)
+    shown = in_view * np.prod(1.0 - hide, axis=2)
     shown[eye] = 0.0
     return az, s2, hide, shown
 
