@@ -16,6 +16,7 @@ from amber_loc.matching.matcher import (
     TRACK_GATE_SIGMAS,
     HandcraftMatcher,
     NetworkMatcher,
+    TruthMatcher,
     default_checkpoint,
     make_matcher,
     parse_method,
@@ -24,6 +25,7 @@ from amber_loc.matching.track import (
     TrackFilter,
     TrackMatcher,
     fuse_priors,
+    hold_unobserved,
     inflate_by_residuals,
     rigid_align,
 )
@@ -85,6 +87,51 @@ def test_fuse_priors_against_hand_computed_values_and_the_gate():
     np.testing.assert_allclose(cov[0, [0, 1, 3], [0, 1, 3]], [0.008, 0.008, 0.005])
     np.testing.assert_array_equal(out[1:], prior[1:])
     np.testing.assert_array_equal(cov[1:], pcov[1:])
+
+
+def test_hold_unobserved_keeps_what_was_carried_to_untouched_robots(scene):
+    seq, poses, cov = scene
+    frame, truth = seq.frame(0), seq.truth(0)
+    lab = np.where(frame.bearings.valid, truth.bearing_robot, -2)
+    lab[3] = np.where(lab[3] >= 0, -1, lab[3])  # robot 3 sees nothing ...
+    lab[lab == 3] = -1                           # ... and nobody sees it
+    est, ecov = poses[0] + 0.01, cov * 0.5
+    moved, mcov = poses[0] - 0.02, cov * 2.0
+    out, ocov = hold_unobserved(frame, lab, est, ecov, moved, mcov)
+    touched = np.isin(np.arange(8), np.r_[np.nonzero((lab >= 0).any(1))[0], lab[lab >= 0]])
+    assert not touched[3] and touched.sum() >= 4
+    np.testing.assert_array_equal(out[touched], est[touched])
+    np.testing.assert_array_equal(ocov[touched], ecov[touched])
+    np.testing.assert_array_equal(out[~touched], moved[~touched])
+    np.testing.assert_array_equal(ocov[~touched], mcov[~touched])
+    out, ocov = hold_unobserved(frame, lab, est, ecov, None, None)  # nothing carried
+    assert np.isnan(out[~touched]).all() and np.isnan(ocov[~touched]).all()
+    np.testing.assert_array_equal(out[touched], est[touched])
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_a_robot_nobody_sees_is_not_fused_with_its_own_prior_again(scene, hold):
+    """A robot outside every camera, its prior off by a constant 0.3 m (an error the frames
+    share, as a tracker's estimate's): holding what bearings told of it (nothing) leaves its
+    prior's variance as it is, while carrying the fused prior on would count the same prior
+    every frame and the filter would trust it more and more."""
+    seq, poses, cov = scene
+    m = TrackMatcher(TruthMatcher(), TrackFilter(hold_unobserved=hold, visibility=False))
+    prior = poses.copy()
+    prior[:, 3, :2] = np.stack([seq.truth(t).position[3, :2] for t in range(len(seq))]) + 0.3
+    ratio = []
+    for t in range(20):
+        frame, truth = seq.frame(t), seq.truth(t)
+        valid = frame.bearings.valid & (truth.bearing_robot != 3)
+        valid[3] = False
+        frame = dataclasses.replace(frame, bearings=dataclasses.replace(frame.bearings,
+                                                                        valid=valid))
+        m.associate(frame, prior[t], cov, truth)
+        ratio.append(m.last_prior[1][3, 0, 0] / cov[3, 0, 0])
+    if hold:
+        np.testing.assert_allclose(ratio, 1.0)
+    else:
+        assert min(ratio[5:]) < 0.6
 
 
 def test_wrong_matches_inflate_what_is_carried(scene):

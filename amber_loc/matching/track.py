@@ -29,7 +29,9 @@ Pipeline (:meth:`TrackMatcher.associate`), per frame:
    (:func:`~amber_loc.matching.visibility.visibility_check`);
 5. :func:`~amber_loc.matching.joint.joint_correction` of every robot's pose from this
    association's azimuths, each robot's covariance scaled by its variance factor
-   (:func:`inflate_by_residuals`), kept for the next frame.
+   (:func:`inflate_by_residuals`), kept for the next frame; a robot no matched detection
+   touches keeps what was carried to it instead (:func:`hold_unobserved`: its corrected pose
+   would be this frame's prior, whose error the next frame's prior shares).
 
 A gap longer than ``max_gap`` s, a change of the robot count, or a non-finite carried pose
 (that robot only) drops what is carried; ``reset()`` forgets it. Method ids: ``<base>+track``
@@ -53,7 +55,8 @@ from .joint import JointRefine, _edges, _linearize, joint_correction, prior_cova
 from .matcher import Matcher, WrappedMatcher
 from .visibility import visibility_check
 
-__all__ = ["TrackFilter", "TrackMatcher", "rigid_align", "fuse_priors", "inflate_by_residuals"]
+__all__ = ["TrackFilter", "TrackMatcher", "rigid_align", "fuse_priors", "inflate_by_residuals",
+           "hold_unobserved"]
 
 _AXES = (0, 1, 3)  # x, y, yaw: what bearings of ground robots constrain (z passes through)
 
@@ -79,6 +82,12 @@ class TrackFilter(Checked):
             robot the camera cannot see (hidden behind a nearer one, out of view) while a
             robot it can see explains them better (:func:`~.visibility.visibility_check`),
             unless the base models visibility itself (``likelihood``).
+        hold_unobserved: a robot that no matched detection constrains in a frame (neither
+            seen nor seeing) carries its propagated estimate from before (or nothing), not
+            the fused prior: a prior's error is correlated from frame to frame (a tracker's
+            estimate, the benchmark's AR(1) noise), so carrying it forward and fusing it
+            with the next frame's prior would count it again every frame and make the
+            filter confident of the prior's error (:func:`hold_unobserved`).
     """
 
     vel_sigma: float = num(0.063, 0.0, 10.0, lo_open=True)
@@ -90,6 +99,7 @@ class TrackFilter(Checked):
     inflate: bool = flag(True)
     start_frames: int = num(10, 0, 10**6, integer=True)
     visibility: bool = flag(True)
+    hold_unobserved: bool = flag(True)
 
 
 def inflate_by_residuals(frame, est: np.ndarray, ecov: np.ndarray, assoc: np.ndarray,
@@ -110,6 +120,26 @@ def inflate_by_residuals(frame, est: np.ndarray, ecov: np.ndarray, assoc: np.nda
         np.add.at(cnt, idx, 1.0)
     factor = np.maximum(1.0, tot / np.maximum(cnt, 1.0))
     return ecov * factor[:, None, None]
+
+
+def hold_unobserved(frame, assoc: np.ndarray, est: np.ndarray, ecov: np.ndarray,
+                    moved: np.ndarray | None, mcov: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``est``/``ecov`` with each robot that no usable matched detection of ``assoc`` touches
+    (as observer or target) replaced by its carried estimate ``moved``/``mcov`` (NaN where
+    nothing was carried, or ``moved`` is None): what such a robot carries forward is what
+    bearings told of it before, not this frame's prior."""
+    obs, tgt, _ = _edges(frame, np.asarray(assoc), est)
+    seen = np.zeros(est.shape[0], bool)
+    seen[obs], seen[tgt] = True, True
+    if seen.all():
+        return est, ecov
+    est, ecov = est.copy(), ecov.copy()
+    if moved is None or mcov is None:
+        est[~seen], ecov[~seen] = np.nan, np.nan
+    else:
+        est[~seen], ecov[~seen] = moved[~seen], mcov[~seen]
+    return est, ecov
 
 
 def rigid_align(src: np.ndarray, dst: np.ndarray, w_pos: np.ndarray, w_yaw: np.ndarray
@@ -192,7 +222,7 @@ class TrackMatcher(WrappedMatcher):
     def associate(self, frame, poses, cov=None, truth=None) -> np.ndarray:
         poses = np.asarray(poses, float)
         pcov = prior_covariance(cov, poses.shape[0], self.refine)
-        fused, fcov, carried = self._prior(frame, poses, pcov)
+        fused, fcov, carried, moved = self._prior(frame, poses, pcov)
         self._since_start = self._since_start + 1 if carried else 0
         self.last_prior = (fused, fcov)
         out = self._base(frame, fused, fcov, truth)
@@ -203,6 +233,8 @@ class TrackMatcher(WrappedMatcher):
             est, ecov = joint_correction(frame, fused, fcov, out, self.refine)
         if self.filt.inflate:
             ecov = inflate_by_residuals(frame, est, ecov, out, self.refine)
+        if self.filt.hold_unobserved:
+            est, ecov = hold_unobserved(frame, out, est, ecov, *(moved or (None, None)))
         self._carried = (float(frame.time), est, ecov)
         self.last_scores = self.base.last_scores
         return out
@@ -216,17 +248,18 @@ class TrackMatcher(WrappedMatcher):
         return out
 
     def _prior(self, frame: MeasurementFrame, poses: np.ndarray, pcov: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Steps 1-3 of the module docstring: the fused prior, its covariance, and whether
-        anything was carried (else the prior itself)."""
+               ) -> tuple[np.ndarray, np.ndarray, bool, tuple[np.ndarray, np.ndarray] | None]:
+        """Steps 1-3 of the module docstring: the fused prior, its covariance, whether
+        anything was carried (else the prior itself) and the carried poses and covariances
+        as aligned (N, 4), (N, 4, 4) (None when nothing was carried)."""
         n = poses.shape[0]
         self.last_fused = np.zeros(n, bool)
         if self._carried is None:
-            return poses, pcov, False
+            return poses, pcov, False, None
         t0, est, ecov = self._carried
         dt = float(frame.time) - t0
         if est.shape[0] != n or not 0.0 < dt <= self.filt.max_gap:
-            return poses, pcov, False
+            return poses, pcov, False, None
         f = self.filt
         moved, mcov = propagate(est, ecov, frame, dt, REF_MAP, f.vel_sigma, f.yaw_rate_sigma,
                                 f.walk_sigma, f.walk_yaw_sigma)
@@ -237,4 +270,4 @@ class TrackMatcher(WrappedMatcher):
         moved = rigid_align(np.where(good[:, None], moved, 0.0), poses, w_pos, w_yaw)
         moved[~good] = np.nan
         fused, fcov, self.last_fused = fuse_priors(poses, pcov, moved, mcov, f.gate)
-        return fused, fcov, True
+        return fused, fcov, True, (moved, mcov)
