@@ -321,6 +321,20 @@ def test_train_camera_variation_option():
     assert seq.frame(0).layout.camera_fov_deg == 300.0
 
 
+def test_train_camera_share_keeps_the_rest_of_the_scenes_default():
+    from amber_loc.matching.train import _parser, scene_specs
+    assert _parser().parse_args(["--out", "x.pt", "--camera-share", "0.5"]).camera_share == 0.5
+    plain = scene_specs(TrainConfig(), 6, np.random.default_rng(3))
+    every = scene_specs(TrainConfig(vary_camera=True), 6, np.random.default_rng(3))
+    half = scene_specs(TrainConfig(vary_camera=True, camera_share=0.5), 6,
+                       np.random.default_rng(3))
+    assert [sp[:3] for sp in every] == [sp[:3] for sp in half] == plain
+    assert all(len(sp) == 4 for sp in every) and [len(sp) for sp in half] == [4] * 3 + [3] * 3
+    assert half[:3] == every[:3]
+    with pytest.raises(ValueError, match="camera_share"):
+        TrainConfig(camera_share=1.5)
+
+
 def test_checkpoint_round_trip(tmp_path, toy):
     _, ds = toy
     net = _net(dim=16, blocks=1, heads=2)

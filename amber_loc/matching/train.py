@@ -37,8 +37,8 @@ from amber_loc.train.optim import clipped_step
 
 from .data import MatchDataset, PriorNoise, simulate_corpus
 
-__all__ = ["TrainConfig", "build_datasets", "train", "save_checkpoint", "pick_threshold",
-           "finetune_matcher"]
+__all__ = ["TrainConfig", "scene_specs", "build_datasets", "train", "save_checkpoint",
+           "pick_threshold", "finetune_matcher"]
 
 R_MAX, K_MAX = 15, 16
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
@@ -46,7 +46,12 @@ THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
 @dataclass(frozen=True)
 class TrainConfig(Checked):
-    """Pretraining settings (validated)."""
+    """Pretraining settings (validated).
+
+    ``vary_camera``: training scenes' cameras drawn from 90-360 deg and 4-12 m instead of the
+    bench's 120 deg / 6 m; ``camera_share``: with it, the share of the sequences (training and
+    validation each) that get a drawn camera, the rest keep the default (1.0: all).
+    """
 
     seed: int = num(0, 0, integer=True)
     steps: int = num(1000, 0, integer=True)
@@ -65,6 +70,7 @@ class TrainConfig(Checked):
     cosine: bool = True
     max_yaw_deg: float = num(5.0, 0.2, 57.0)
     vary_camera: bool = False
+    camera_share: float = num(1.0, 0.0, 1.0)
 
     def _check(self) -> None:
         if not 2 <= self.min_robots <= self.max_robots <= R_MAX + 1:
@@ -74,18 +80,27 @@ class TrainConfig(Checked):
             raise ValueError(f"TrainConfig.lr={self.lr!r} is not allowed; allowed: (0, 1)")
 
 
+def scene_specs(cfg: TrainConfig, count: int, rng: np.random.Generator) -> list[tuple]:
+    """``count`` (robots, clutter rate, seed[, (fov deg, range m)]) specs of
+    :func:`~.data.simulate_corpus`: the camera for the first ``camera_share`` of them when
+    ``vary_camera`` (drawn after the scene specs, so the default data stay the same)."""
+    specs: list[tuple] = [(int(rng.integers(cfg.min_robots, cfg.max_robots + 1)),
+                           float(rng.uniform(0.3, 2.0)), int(rng.integers(10**6, 2**31)))
+                          for _ in range(count)]
+    if not cfg.vary_camera:
+        return specs
+    cams = [(float(rng.uniform(90.0, 360.0)), float(rng.uniform(4.0, 12.0))) for _ in specs]
+    varied = int(round(cfg.camera_share * count))
+    return [sp + (cam,) if i < varied else sp
+            for i, (sp, cam) in enumerate(zip(specs, cams, strict=True))]
+
+
 def build_datasets(cfg: TrainConfig, rng: np.random.Generator) -> tuple[MatchDataset,
                                                                          MatchDataset]:
     """Simulate and featurize the training and validation sequences."""
     def make(count: int) -> MatchDataset:
         ds = MatchDataset(R_MAX, K_MAX)
-        specs: list[tuple] = [(int(rng.integers(cfg.min_robots, cfg.max_robots + 1)),
-                               float(rng.uniform(0.3, 2.0)), int(rng.integers(10**6, 2**31)))
-                              for _ in range(count)]
-        if cfg.vary_camera:  # drawn after the scene specs: the default data stay the same
-            specs = [sp + ((float(rng.uniform(90.0, 360.0)), float(rng.uniform(4.0, 12.0))),)
-                     for sp in specs]
-        for seq in simulate_corpus(specs, cfg.frames):
+        for seq in simulate_corpus(scene_specs(cfg, count, rng), cfg.frames):
             noise = PriorNoise(float(rng.uniform(0.02, 0.3)),
                                float(np.radians(rng.uniform(0.2, cfg.max_yaw_deg))), 0.9)
             ds.add_sequence(seq, noise, rng)
