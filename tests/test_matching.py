@@ -288,7 +288,10 @@ def test_prior_bearings_match_associate_nearest(toy):
 
 # -- training, checkpoints, config -------------------------------------------------------------
 
-def test_tiny_training_lowers_loss(toy, tmp_path):
+def test_tiny_training_lowers_loss_and_beats_handcraft(toy, tmp_path):
+    """30 steps of a 16-wide one-block network (a few seconds): the loss falls, and on a
+    cluttered scene of its own with the bench's prior it beats handcraft @0.99 (F1 0.885
+    against 0.820 when written)."""
     cfg = TrainConfig(seed=0, steps=30, batch=32, lr=3e-3, sequences=2, val_sequences=1,
                       frames=40, min_robots=5, max_robots=6, train_iters=10, val_every=10,
                       val_batches=2, cosine=False)
@@ -296,6 +299,11 @@ def test_tiny_training_lowers_loss(toy, tmp_path):
     assert hist["best_val_loss"] < 0.8 * hist["initial_val_loss"]
     again = MatchingNetwork.from_checkpoint(tmp_path / "m.pt")
     assert again.config == net.config and 0.0 < net.config.threshold < 1.0
+    seqs = simulate_corpus([(6, 1.5, 4343)], 40)
+    noise = PriorNoise(0.1, np.radians(1.0), 0.9)
+    hand = evaluate_matcher(make_matcher("handcraft@0.99"), seqs, noise)["f1"]
+    mine = evaluate_matcher(make_matcher("tgnn-compact-win3", net=net), seqs, noise)["f1"]
+    assert mine > hand + 0.03
 
 
 def test_train_heading_noise_option():
