@@ -51,10 +51,10 @@ from amber_loc.problem import to_reference
 
 from .matcher import Matcher
 
-__all__ = ["CameraModel", "LikelihoodMatcher", "view_and_hiding"]
+__all__ = ["CameraModel", "LikelihoodMatcher", "view_and_hiding", "azimuth_variance"]
 
 _BIG = 1e6
-_MIN_RANGE = 0.05
+MIN_RANGE = 0.05
 
 
 @dataclass(frozen=True)
@@ -162,11 +162,10 @@ class LikelihoodMatcher(Matcher):
         pos, zs, ys = sig
         body = to_reference(poses[tgt], poses[i])  # (R, 4) in the observer's body frame
         bx, by, dz = body[:, 0], body[:, 1], body[:, 2]
-        r = np.maximum(np.hypot(bx, by), _MIN_RANGE)
+        r = np.maximum(np.hypot(bx, by), MIN_RANGE)
         az0 = np.arctan2(by, bx)
-        var = pos[i] ** 2 + pos[tgt] ** 2
         cam = np.radians(self.camera.noise_deg)
-        saz = np.sqrt(np.minimum(var / r ** 2, 1.0) + ys[i] ** 2 + cam ** 2)
+        saz = np.sqrt(azimuth_variance(pos[i] ** 2 + pos[tgt] ** 2, r, ys[i] ** 2, cam))
         if self.planar:
             el, sel = np.zeros_like(r), np.full_like(r, np.sqrt(2) * cam)
         else:
@@ -212,6 +211,14 @@ class LikelihoodMatcher(Matcher):
         w = 1.0 / (np.minimum(tgt_pos ** 2 / r ** 2, 1.0) + cam ** 2)
         info = jac.T @ (w[:, None] * jac) + np.diag([obs_pos ** -2, obs_pos ** -2, obs_yaw ** -2])
         return np.linalg.solve(info, jac.T @ (w * -res))
+
+
+def azimuth_variance(pair_var: np.ndarray, r: np.ndarray, yaw_var: np.ndarray | float,
+                     cam: float) -> np.ndarray:
+    """Variance (rad^2) of a prior's predicted azimuth: the two robots' summed per-axis
+    position variance ``pair_var`` over the squared range ``r`` (capped at 1), the observer's
+    yaw variance and the camera's noise ``cam`` (rad) squared (broadcasting)."""
+    return np.minimum(pair_var / r ** 2, 1.0) + yaw_var + cam ** 2
 
 
 def view_and_hiding(az: np.ndarray, r: np.ndarray, sigma: np.ndarray, radius: float,

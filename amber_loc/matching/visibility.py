@@ -36,11 +36,10 @@ import numpy as np
 
 from amber_env.geometry import wrap_angle
 
-from .likelihood import CameraModel, view_and_hiding
+from .likelihood import MIN_RANGE, CameraModel, azimuth_variance, view_and_hiding
 
 __all__ = ["visibility_check", "visibility"]
 
-_MIN_RANGE = 0.05
 _DEFAULT_CAMERA = CameraModel()
 
 
@@ -48,7 +47,7 @@ def _body(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, N) azimuth of robot j in observer i's body frame and their planar distance."""
     d = poses[None, :, :2] - poses[:, None, :2]
     az = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - poses[:, 3:4])
-    return az, np.maximum(np.hypot(d[..., 0], d[..., 1]), _MIN_RANGE)
+    return az, np.maximum(np.hypot(d[..., 0], d[..., 1]), MIN_RANGE)
 
 
 def visibility(poses: np.ndarray, cov: np.ndarray, camera: CameraModel, half_fov: float,
@@ -66,9 +65,9 @@ def visibility(poses: np.ndarray, cov: np.ndarray, camera: CameraModel, half_fov
     n = poses.shape[0]
     az, rng = _body(poses)
     var = np.clip((cov[:, 0, 0] + cov[:, 1, 1]) / 2, 1e-8, None)
-    cam2 = np.radians(camera.noise_deg) ** 2
-    s2 = (np.minimum((var[:, None] + var[None, :]) / rng ** 2, 1.0)
-          + np.clip(cov[:, 3, 3], 1e-10, None)[:, None] + cam2)
+    s2 = azimuth_variance(var[:, None] + var[None, :], rng,
+                          np.clip(cov[:, 3, 3], 1e-10, None)[:, None],
+                          np.radians(camera.noise_deg))
     in_view, hide = view_and_hiding(az, rng, np.sqrt(s2), camera.robot_radius, half_fov,
                                     max_range)  # per observer i: (i, j), (i, j, m)
     eye = np.eye(n, dtype=bool)
