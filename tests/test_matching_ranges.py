@@ -95,3 +95,40 @@ def test_bad_settings_raise(field, value):
         RangeAssociation(**{field: value})
     with pytest.raises(ValueError, match="range_association"):
         PGOOptions(range_association=1)
+
+
+def _random_pairs(rng: np.random.Generator, d: int, r: int):
+    pair = rng.normal(-1.0, 2.0, (d, r, d, r))
+    pair[rng.random(pair.shape) < 0.3] = -3.0
+    allowed = (pair.reshape(d, r, -1).max(-1) > 0.0) if d > 1 else np.zeros((d, r), bool)
+    padded = np.zeros((d, r + 1, d, r + 1))
+    padded[:, :r, :, :r] = pair
+    return padded, allowed
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("budget", [40, 2000])
+def test_compiled_enumeration_equals_numpy(compiled: bool, budget: int) -> None:
+    """The compiled labelling enumeration gives the NumPy one's scores bit for bit, and gives
+    up (None) exactly when it does; ``compiled=False`` runs the kernel's Python source."""
+    from amber_loc.matching import ranges, ranges_kernels
+    if compiled and not ranges_kernels.COMPILED:
+        pytest.skip("numba not installed")
+    kernel = ranges_kernels._KERNEL if compiled else ranges_kernels._KERNEL.py_func
+    rng = np.random.default_rng(budget)
+    given_up = scored = 0
+    for _ in range(60 if compiled else 25):
+        d, r = int(rng.integers(1, 9)), int(rng.integers(1, 7))
+        if not compiled and d * r >= 20:
+            continue  # the pure-Python loops are slow on big observers
+        padded, allowed = _random_pairs(rng, d, r)
+        ref = ranges.best_per_label_numpy(padded, allowed, budget)
+        best = np.empty((d, r + 1))
+        ok = kernel(padded, allowed, budget, best)
+        assert ok == (ref is not None)
+        if ok:
+            assert np.array_equal(best, ref)
+            scored += 1
+        else:
+            given_up += 1
+    assert scored > 3 and (given_up > 0 or budget > 100 or not compiled)

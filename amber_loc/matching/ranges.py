@@ -39,7 +39,10 @@ from amber_env.checked import Checked, flag, num
 from amber_env.measurements import MeasurementFrame
 from amber_loc.trackers.init import pair_ranges
 
-__all__ = ["RangeAssociation", "range_matrix", "associate_by_ranges", "merge_associations"]
+from . import ranges_kernels
+
+__all__ = ["RangeAssociation", "range_matrix", "associate_by_ranges", "merge_associations",
+           "best_per_label_numpy"]
 
 
 @dataclass(frozen=True)
@@ -127,16 +130,28 @@ def _best_per_label(pair: np.ndarray, budget: int) -> np.ndarray | None:
     ``pair`` (D, R, D, R); None when more than ``budget`` labellings would be scored.
 
     A label (d, k) no positive pair supports is left out: turning d to clutter in any
-    labelling that uses it loses nothing, so no maximum and no margin changes. The rest are
-    grown detection by detection as arrays (rows = labellings), scored incrementally; the
-    product of the detections' label counts, an upper bound on the count, rules out at once
-    an observer far over the budget."""
+    labelling that uses it loses nothing, so no maximum and no margin changes. The product of
+    the detections' label counts, an upper bound on the count, rules out at once an observer
+    far over the budget; the rest are enumerated by :func:`best_per_label_numpy`, or by its
+    compiled loops (:mod:`.ranges_kernels`) where numba is installed."""
     d, r = pair.shape[:2]
     allowed = (pair.reshape(d, r, -1).max(-1) > 0.0) if d > 1 else np.zeros((d, r), bool)
     if np.prod(1.0 + allowed.sum(1)) > 20.0 * budget:  # bound on the count: far too many
         return None
     padded = np.zeros((d, r + 1, d, r + 1))
     padded[:, :r, :, :r] = pair
+    if ranges_kernels.COMPILED:
+        return ranges_kernels.best_per_label(padded, allowed, budget)
+    return best_per_label_numpy(padded, allowed, budget)  # pragma: no cover - without numba
+
+
+def best_per_label_numpy(padded: np.ndarray, allowed: np.ndarray, budget: int
+                         ) -> np.ndarray | None:
+    """:func:`_best_per_label`'s enumeration in NumPy: from ``padded`` (D, R+1, D, R+1) pair
+    scores (clutter label R scoring 0) and the ``allowed`` (D, R) labels, the labellings grown
+    detection by detection as arrays (rows = labellings), scored incrementally; None as soon
+    as more than ``budget`` of them exist."""
+    d, r = padded.shape[0], padded.shape[1] - 1
     labs = np.zeros((1, 0), np.int64)
     score = np.zeros(1)
     for e in range(d):

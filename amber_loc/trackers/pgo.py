@@ -132,7 +132,8 @@ from .plane_mirror import AnchorMirrorCheck
 from .range_odometry import RangeOdometryCheck
 from .revote import PendingRevotes
 
-__all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest", "single_thread",
+__all__ = ["PGOTracker", "PGOOptions", "batch_factors", "associate_nearest",
+           "associate_nearest_views", "single_thread",
            "solve_problems", "view_in_frame"]
 
 
@@ -217,29 +218,41 @@ def associate_nearest(frame: MeasurementFrame, poses: np.ndarray,
     """(N, K) robot index per detection from predicted bearings of ``poses`` (N, 4) (any common
     frame): mutual best cosine above the threshold, else -1 (unmatched); -2 padding. With
     ``observer``, only that robot's detections, (K,) (the same row, computed alone)."""
+    rows = None if observer is None else np.array([observer])
+    out = associate_nearest_views(frame, np.asarray(poses)[None], cos_threshold, rows)[0]
+    return out if observer is None else out[0]
+
+
+def associate_nearest_views(frame: MeasurementFrame, poses: np.ndarray, cos_threshold: float,
+                            rows: np.ndarray | None = None) -> np.ndarray:
+    """:func:`associate_nearest` of several views at once: ``poses`` (V, N, 4), each view's
+    poses in its own frame, gives (V, N, K) (or (V, len(rows), K) for the observers ``rows``),
+    view ``v``'s labels exactly those of ``associate_nearest(frame, poses[v], ...)``."""
     b = frame.bearings
     n, k = b.valid.shape
-    rows = np.arange(n) if observer is None else np.array([observer])
+    views = poses.shape[0]
+    rows = np.arange(n) if rows is None else rows
     valid = b.valid[rows]
-    out = np.where(valid, -1, -2)
-    if k == 0 or not valid.any():
-        return out if observer is None else out[0]
-    d = poses[None, :, :3] - poses[rows, None, :3]  # (obs, tgt, 3)
-    c, s = np.cos(poses[rows, 3])[:, None], np.sin(poses[rows, 3])[:, None]
+    out = np.broadcast_to(np.where(valid, -1, -2), (views,) + valid.shape).copy()
+    if k == 0 or not valid.any() or views == 0:
+        return out
+    d = poses[:, None, :, :3] - poses[:, rows, None, :3]  # (view, obs, tgt, 3)
+    c, s = np.cos(poses[:, rows, 3])[..., None], np.sin(poses[:, rows, 3])[..., None]
     body = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]],
                     -1)
     unit = body / np.maximum(np.linalg.norm(body, axis=-1, keepdims=True), 1e-9)
-    cos = np.einsum("okc,otc->okt", b.vectors[rows], unit)  # (obs, det, tgt)
-    cos[np.arange(rows.size), :, rows] = -2.0  # no robot detects itself
-    cos = np.where(valid[..., None], cos, -2.0)
-    best_t = cos.argmax(2)
-    best_d = cos.argmax(1)  # (obs, tgt)
+    cos = np.einsum("okc,votc->vokt", b.vectors[rows], unit)  # (view, obs, det, tgt)
+    cos[:, np.arange(rows.size), :, rows] = -2.0  # no robot detects itself
+    cos = np.where(valid[None, ..., None], cos, -2.0)
+    best_t = cos.argmax(3)
+    best_d = cos.argmax(2)  # (view, obs, tgt)
     obs, det = np.nonzero(valid)
-    tgt = best_t[obs, det]
-    mutual = best_d[obs, tgt] == det
-    ok = mutual & (cos[obs, det, tgt] >= cos_threshold)
-    out[obs[ok], det[ok]] = tgt[ok]
-    return out if observer is None else out[0]
+    for v in range(views):
+        tgt = best_t[v, obs, det]
+        mutual = best_d[v, obs, tgt] == det
+        ok = mutual & (cos[v, obs, det, tgt] >= cos_threshold)
+        out[v, obs[ok], det[ok]] = tgt[ok]
+    return out
 
 
 CONSENSUS_COS = 0.99
@@ -555,9 +568,8 @@ class PGOTracker:
             self._share_by_cost()
         if not frame.bearings.valid.any():
             return
-        assoc = [associate_nearest(frame, self.poses[v], CONSENSUS_COS) >= 0
-                 for v in range(self.refs.size)]
-        score = np.array([a.sum() for a in assoc])
+        assoc = associate_nearest_views(frame, self.poses, CONSENSUS_COS) >= 0
+        score = assoc.sum((1, 2))
         best = int(score.argmax())
         worse = (score[best] >= score + 2) & (score[best] >= 1.25 * score)
         worse &= self._cost_ema > self._cost_ema[best]
@@ -744,9 +756,13 @@ class PGOTracker:
         the frame and the options alone)."""
         problems = []
         ranged = self._ranged_labels(frame) if ranged is ... else ranged
+        nearest = None  # every view's nearest-neighbour labels in one call
+        if self.opt.association == "nearest" and self.refs.size > 1:
+            nearest = associate_nearest_views(frame, self.poses, self.opt.cos_threshold)
         for v, ref in enumerate(self.refs):
             val = values[v] if isinstance(values, list) else values
-            assoc = self._association(frame, v, truth, ranged)
+            assoc = self._association(frame, v, truth, ranged,
+                                      None if nearest is None else nearest[v])
             problems.append(build_problem(frame, ref=int(ref), association=assoc,
                                           prior=self.poses[v], prior_cov=self.cov[v],
                                           ref_pose=None if ref == REF_MAP else np.zeros(4),
@@ -921,10 +937,12 @@ class PGOTracker:
             self._joint.adopt(other._joint, v)
 
     def _association(self, frame: MeasurementFrame, v: int, truth: GroundTruth | None,
-                     ranged: np.ndarray | None = None) -> np.ndarray | None:
+                     ranged: np.ndarray | None = None, nearest: np.ndarray | None = None
+                     ) -> np.ndarray | None:
         """View ``v``'s association (module docstring, step 2); ``ranged``: the frame's
         range-consistent labels (:meth:`_ranged_labels`), which override it in robot-frame
-        views."""
+        views; ``nearest``: the view's nearest-neighbour labels where the caller computed
+        them (:func:`associate_nearest_views`)."""
         mode = self.opt.association
         if mode == "none" or self._warming(frame, v):  # (never with the true association)
             return None
@@ -933,7 +951,8 @@ class PGOTracker:
                 raise ValueError("association='truth' needs truth=GroundTruth in update()")
             return truth.bearing_robot
         if mode == "nearest":
-            out = associate_nearest(frame, self.poses[v], self.opt.cos_threshold)
+            out = associate_nearest(frame, self.poses[v], self.opt.cos_threshold) \
+                if nearest is None else nearest
         else:
             out = self._matcher(v).associate(frame, self.poses[v], self.cov[v], truth=truth)
         if ranged is None or self.refs[v] == REF_MAP:
