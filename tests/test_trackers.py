@@ -265,3 +265,27 @@ def test_heading_check_fixes_a_wrong_heading_in_the_pgo_tracker(anchored_seq):
         return np.degrees(np.abs(np.array(errs)[-5:]).mean(0).max())  # worst robot, at the end
     with_check, without = mean_error_deg(True), mean_error_deg(False)
     assert with_check < 20.0 and with_check < 0.6 * without, (with_check, without)
+
+
+@pytest.mark.parametrize("kind", ["pgo", "anyamber"])
+def test_a_lone_robot_whose_camera_sees_only_clutter_is_tracked(kind):
+    """One robot, one tag, anchors and a camera with clutter: every detection is clutter and
+    there is no other robot to explain it. The single-tag heading vote once crashed here
+    (a reduction over zero candidate robots)."""
+    from amber_env import swarm_v0
+    from amber_loc.wrappers import get_tracker
+    env = swarm_v0.parallel_env("cluttered_lab", num_robots=1, num_anchors=4, max_steps=30,
+                                task="navigation")
+    env.reset(seed=3)
+    u = env.unwrapped
+    tracker = get_tracker(kind)
+    detections = 0
+    while env.agents:
+        frame = u.measurements()
+        detections += int(frame.bearings.valid.sum())
+        est = tracker.update(frame)
+        assert np.isfinite(est.poses).all() and np.isfinite(est.cov).all()
+        env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    assert detections > 0  # the case under test: clutter came
+    err = np.linalg.norm(est.poses[0, 0, :2] - u.ground_truth().position[0, :2])
+    assert err < 0.5

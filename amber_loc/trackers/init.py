@@ -322,7 +322,7 @@ def yaw_vote(poses: np.ndarray, frame: MeasurementFrame, j: int,
     robot, the number it explains, and the number ``j``'s current heading explains."""
     b = frame.bearings
     az = np.arctan2(b.vectors[j, :, 1], b.vectors[j, :, 0])[b.valid[j]]
-    if az.size == 0:
+    if az.size == 0 or poses.shape[0] < 2:  # nothing seen, or no other robot (clutter only)
         return float(poses[j, 3]), 0, 0
     d = np.delete(poses[:, :2] - poses[j, :2], j, axis=0)
     world = np.arctan2(d[:, 1], d[:, 0])  # (N-1,)
