@@ -135,8 +135,10 @@ class AnchorConfig(Checked):
 
 @dataclass(frozen=True)
 class UWBConfig(Checked):
-    """Two-way ranging. Range = true distance + per-pair bias (drawn per scene, mean
-    ``bias_mean``, spread ``bias_std``) + Ornstein-Uhlenbeck drift (stationary std ``drift_std``,
+    """Two-way ranging. Range = true distance + per-pair bias (mean ``bias_mean``, spread
+    ``bias_std``; drawn at every reset from the episode's generator, or with ``bias_seed`` once
+    for the deployment: the same radios, so the same biases, in every episode) +
+    Ornstein-Uhlenbeck drift (stationary std ``drift_std``,
     time constant ``drift_tau``) + Gaussian noise ``noise_std``; NLOS adds a positive lognormal
     error (median ``nlos_median``, log-sd ``nlos_log_sigma``) and raises the dropout to
     ``nlos_dropout``; with ``outlier_prob`` a range is replaced by a uniform draw in
@@ -158,6 +160,7 @@ class UWBConfig(Checked):
     dropout: float = num(0.02, 0.0, 1.0)
     outlier_prob: float = num(0.001, 0.0, 1.0)
     outlier_max: float = num(50.0, 0.0, 1e4)
+    bias_seed: int | None = num(None, 0, 2**63 - 1, integer=True, optional=True)
 
 
 @dataclass(frozen=True)

@@ -52,6 +52,8 @@ Arguments
 Seeding
     The env owns one ``np.random.Generator`` (``env.unwrapped.np_random``), seeded by
     ``reset(seed=...)`` and handed to the world and every sensor; no global random state.
+    One exception, by request: ``uwb.bias_seed`` draws the per-pair UWB biases once from a
+    generator of their own (one deployment's radios, shared by every episode).
 
 Version history
     * v0: initial release. Added since, defaults unchanged (same episodes under a seed):
@@ -59,7 +61,8 @@ Version history
       ``task.slot_velocity`` (formation followers' ``extra`` block carries their slot's
       velocity from the leader's broadcast command);
       ``SensorLayout.camera_fov_deg`` / ``camera_range`` (the camera's calibration in every
-      ``MeasurementFrame``, None without a camera).
+      ``MeasurementFrame``, None without a camera); ``uwb.bias_seed`` (per-pair biases fixed
+      for the deployment instead of drawn per episode; default None: per episode).
 """
 
 from __future__ import annotations

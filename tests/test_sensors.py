@@ -73,6 +73,30 @@ def test_per_pair_bias_is_constant_within_a_scene_and_spread_across_pairs():
     assert per_pair.std() == pytest.approx(0.1, rel=0.15)
 
 
+@pytest.mark.parametrize("bias_seed", [None, 7])
+def test_bias_seed_fixes_the_per_pair_biases_across_episodes(bias_seed):
+    """Without ``bias_seed`` each reset draws new per-pair biases (a new deployment per
+    episode); with it every episode has the same ones, spread as configured, while the
+    episode's own draws (noise, drift) still differ and are the same as without it."""
+    cfg = replace(QUIET, bias_std=0.1, drift_std=0.02, bias_seed=bias_seed)
+    lay = _layout(8, 2, 8)
+    biases, drifts = [], []
+    for seed in (0, 1):
+        sensor = UWBSensor(cfg, lay, 0.1)
+        sensor.reset(np.random.default_rng(seed))
+        biases.append(sensor.bias.copy())
+        drifts.append(sensor.drift.copy())
+    same = np.array_equal(biases[0], biases[1])
+    assert same == (bias_seed is not None)
+    assert not np.array_equal(drifts[0], drifts[1])
+    assert biases[0].std() == pytest.approx(0.1, rel=0.3)
+    plain = UWBSensor(replace(cfg, bias_seed=None), lay, 0.1)
+    plain.reset(np.random.default_rng(1))
+    np.testing.assert_array_equal(plain.drift, drifts[1])  # the episode stream is unchanged
+    with pytest.raises(ValueError, match="bias_seed"):
+        replace(cfg, bias_seed=-1)
+
+
 def test_drift_is_ornstein_uhlenbeck_with_configured_std_and_time_constant():
     cfg = replace(QUIET, noise_std=0.0, drift_std=0.05, drift_tau=2.0)
     _, val, _, truth = _run(cfg, _layout(2, 1, 8), POS3[:2], 4000)

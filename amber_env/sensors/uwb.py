@@ -8,9 +8,15 @@ Error model of one range slot (tx, rx) at time t::
           nlos_log_sigma) > 0, and the dropout probability becomes nlos_dropout
     outlier (probability outlier_prob): r ~ U(0, outlier_max)
 
-``b_pair ~ N(bias_mean, bias_std^2)`` is drawn once per scene for each pair: the systematic,
-identity-bound error that real radios show (+0.17 to +0.49 m in the recordings) and that the
-tracker's sensor embeddings learn. Pairs farther apart than ``max_range`` give nothing.
+``b_pair ~ N(bias_mean, bias_std^2)`` is the systematic, identity-bound error that real radios
+show (+0.17 to +0.49 m in the recordings). By default it is drawn again at every reset from the
+episode's generator (a new deployment per episode: domain randomization); with
+``UWBConfig.bias_seed`` it is drawn once, from its own generator seeded by that value, and every
+episode of the config shares it (one deployment: the same radios, as the trajectories of one
+real recording do; what a per-pair sensor model fitted on one trajectory can carry to the
+next). Drift, noise, dropouts and outliers always come from the episode's generator, whose
+draws are the same with or without ``bias_seed``. Pairs farther apart than ``max_range`` give
+nothing.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ def uwb_pairs(layout: SensorLayout, inter_robot: bool = True,
 
 
 class UWBSensor:
-    """Ranges for all candidate pairs of a layout; per-scene biases drawn in :meth:`reset`."""
+    """Ranges for all candidate pairs of a layout; per-pair biases drawn in :meth:`reset`."""
 
     def __init__(self, cfg: UWBConfig, layout: SensorLayout, dt: float) -> None:
         self.cfg, self.layout, self.dt = cfg, layout, dt
@@ -70,7 +76,9 @@ class UWBSensor:
 
     def reset(self, rng: np.random.Generator) -> None:
         m, c = self.num_pairs, self.cfg
-        self.bias = rng.normal(c.bias_mean, c.bias_std, m)
+        self.bias = rng.normal(c.bias_mean, c.bias_std, m)  # drawn either way: same stream
+        if c.bias_seed is not None:
+            self.bias = np.random.default_rng(c.bias_seed).normal(c.bias_mean, c.bias_std, m)
         self.drift = rng.normal(0.0, c.drift_std, m)
         self.schedule.reset(rng)
 
