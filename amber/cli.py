@@ -150,7 +150,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     cases = []
     for name in scenes:
         print(f"simulating {name}")
-        cases.append(scene_case(name, frames=args.max_frames))
+        cases.append(scene_case(name, frames=args.max_frames, bias_seed=args.bias_seed))
     for spec in args.real or []:
         print(f"loading {spec}")
         cases.extend(real_cases(spec, max_frames=args.max_frames))
@@ -280,6 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--association", default="nearest",
                     help="AnyAmber's bearing association at test time (a matcher id, e.g. "
                          "tgnn-compact-win3; its network is then fine-tuned with the rest)")
+    ev.add_argument("--bias-seed", type=int, default=None,
+                    help="scenes: both trajectories share one draw of per-pair UWB biases "
+                         "(uwb.bias_seed, one deployment's radios); default: one draw each")
     ev.add_argument("--save-finetuned", default=None,
                     help="directory for the models fine-tuned by the anyamber methods")
     ev.set_defaults(func=_cmd_eval)

@@ -11,7 +11,10 @@ simulated result.
 Methods: ``oracle`` (ground truth), ``ekf`` (per-robot map-frame EKF with anchors, the
 relative information-form EKF without), ``pgo`` (nearest-neighbour
 bearing association), ``pgo-truth`` (PGO with the ground-truth association: an upper bound for
-the association step), ``pgo-<matcher>`` (PGO with a matcher of :mod:`amber_loc.matching`:
+the association step), ``pgo-pairs`` (PGO on ranges less per-pair offsets calibrated on the
+fine-tuning part, :mod:`amber_loc.trackers.pair_offsets`: what learning the radios' pair biases
+can give where they persist, real recordings or scenes with ``bias_seed``), ``pgo-<matcher>``
+(PGO with a matcher of :mod:`amber_loc.matching`:
 ``handcraft@0.9``, ``likelihood``, ``gnn-win1``, ``tgnn-compact-win3``, and the last two with
 ``+track``, :mod:`amber_loc.matching.track`; ``pgo`` itself uses handcraft @ 0.99).
 """
@@ -22,7 +25,7 @@ import json
 import time
 from collections.abc import Callable
 from collections.abc import Sequence as Seq
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +45,7 @@ from .evaluate import (
 )
 from .suite_anyamber import AnyAmberMethods, is_anyamber
 from .trackers import EKFOptions, EKFTracker, OracleTracker, PGOOptions, PGOTracker, Tracker
+from .trackers.pair_offsets import PairOffsets, PairOffsetTracker, pair_offsets
 
 __all__ = ["Calibration", "calibrate", "METHODS", "EvalCase", "scene_case", "real_cases",
            "run_suite", "write_json"]
@@ -49,18 +53,29 @@ __all__ = ["Calibration", "calibrate", "METHODS", "EvalCase", "scene_case", "rea
 
 @dataclass(frozen=True)
 class Calibration:
-    """What a baseline may learn from the fine-tuning part: a global range bias (m)."""
+    """What a baseline may learn from the fine-tuning part: a global range bias (m), and the
+    per-pair offsets (``pgo-pairs`` only)."""
 
     bias: float = 0.0
+    pairs: PairOffsets | None = None
 
 
 def calibrate(seq: Sequence) -> Calibration:
-    """Median of (measured - true) over valid, non-outlier ranges of ``seq``."""
+    """Median of (measured - true) over valid, non-outlier ranges of ``seq``, overall and per
+    range slot."""
     a = seq.arrays
     ok = a["range_valid"] & ~a["gt_range_outlier"]
     if not ok.any():
         return Calibration(0.0)
-    return Calibration(float(np.median((a["range_value"] - a["gt_range_true"])[ok])))
+    err = a["range_value"] - a["gt_range_true"]
+    bias = float(np.median(err[ok]))
+    return Calibration(bias, pair_offsets(a["range_tx"], a["range_rx"], err, ok, bias))
+
+
+def _pgo_pairs(c: Calibration) -> Tracker:
+    pairs = c.pairs if c.pairs is not None else PairOffsets(np.zeros(0), np.zeros(0),
+                                                            np.zeros(0), c.bias)
+    return PairOffsetTracker(PGOTracker(PGOOptions(bias=0.0)), pairs)
 
 
 MethodFactory = Callable[[Calibration], Tracker]
@@ -68,6 +83,7 @@ METHODS: dict[str, tuple[MethodFactory, Callable[[Sequence], bool]]] = {
     "oracle": (lambda c: OracleTracker(), lambda s: True),
     "ekf": (lambda c: EKFTracker(EKFOptions(bias=c.bias)), lambda s: True),
     "pgo": (lambda c: PGOTracker(PGOOptions(bias=c.bias)), lambda s: True),
+    "pgo-pairs": (_pgo_pairs, lambda s: True),
     "pgo-truth": (lambda c: PGOTracker(PGOOptions(bias=c.bias, association="truth")),
                   lambda s: bool(s.arrays["bearing_valid"].any())),
     # the joint-covariance prior in every view (PGOOptions.joint_prior); only scenes with
@@ -89,10 +105,15 @@ class EvalCase:
     test: Sequence
 
 
-def scene_case(name: str, frames: int | None = None) -> EvalCase:
-    """Simulate a test scene's two trajectories (``frames`` caps the test length)."""
+def scene_case(name: str, frames: int | None = None, bias_seed: int | None = None) -> EvalCase:
+    """Simulate a test scene's two trajectories (``frames`` caps the test length). With
+    ``bias_seed`` both share one draw of per-pair UWB biases (``UWBConfig.bias_seed``: one
+    deployment's radios) instead of one draw each."""
     from .data.scenes import load_scene, simulate
     scene = load_scene(name)
+    if bias_seed is not None:
+        uwb = replace(scene.env.uwb, bias_seed=bias_seed)
+        scene = replace(scene, env=replace(scene.env, uwb=uwb))
     test_frames = scene.split("test").frames
     cap = test_frames if frames is None else min(frames, test_frames)
     return EvalCase(name, simulate(scene, "finetune"), simulate(scene, "test", frames=cap))

@@ -1,0 +1,95 @@
+"""Per-pair UWB range offsets: a calibration table and a tracker wrapper that applies it.
+
+A deployment's radios give each (tx, rx) pair its own systematic offset (``UWBConfig.bias_std``
+in the simulator; +0.17 to +0.49 m in the real recordings). One global bias, the suite's
+standard calibration, removes their mean; :func:`pair_offsets` estimates each pair's own from a
+trajectory with ground truth (median of measured minus true over valid, non-outlier ranges),
+and :class:`PairOffsetTracker` subtracts them from every frame's ranges before its inner
+tracker sees them. Pairs the table lacks fall back to the global bias. Only useful where the
+offsets persist from the calibration trajectory to the tracked one (the same radios: real
+recordings, or simulated scenes with ``UWBConfig.bias_seed``); where the simulator draws new
+biases every episode it adds noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from amber_env.measurements import GroundTruth, MeasurementFrame
+
+from .base import Estimate, Tracker
+
+__all__ = ["PairOffsets", "pair_offsets", "PairOffsetTracker"]
+
+
+class PairOffsets:
+    """Offsets (m) per (tx, rx) sensor id pair, with ``default`` for the pairs not listed.
+
+    Args:
+        tx, rx: (P,) sensor ids; offsets: (P,) their offsets; default: the rest's.
+    """
+
+    def __init__(self, tx: np.ndarray, rx: np.ndarray, offsets: np.ndarray,
+                 default: float) -> None:
+        tx, rx = np.asarray(tx, np.int64), np.asarray(rx, np.int64)
+        offsets = np.asarray(offsets, float)
+        if not (tx.shape == rx.shape == offsets.shape and tx.ndim == 1):
+            raise ValueError(f"PairOffsets: tx {tx.shape}, rx {rx.shape} and offsets "
+                             f"{offsets.shape} must be equal 1-D shapes")
+        if not (np.isfinite(offsets).all() and np.isfinite(default)):
+            raise ValueError("PairOffsets: offsets and default must be finite")
+        self.default = float(default)
+        self.table = {(int(a), int(b)): float(o) for a, b, o in zip(tx, rx, offsets)}
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def __call__(self, tx: np.ndarray, rx: np.ndarray) -> np.ndarray:
+        """(M,) offset of each slot (tx, rx)."""
+        return np.array([self.table.get((int(a), int(b)), self.default)
+                         for a, b in zip(tx, rx)], dtype=float)
+
+    def __repr__(self) -> str:
+        return f"PairOffsets({len(self)} pairs, default={self.default:.3f})"
+
+
+def pair_offsets(tx: np.ndarray, rx: np.ndarray, error: np.ndarray, ok: np.ndarray,
+                 default: float, min_count: int = 5) -> PairOffsets:
+    """Median range error per slot of a recording: ``tx``, ``rx`` (M,) the slots' pairs,
+    ``error`` (T, M) measured minus true, ``ok`` (T, M) the ranges to use (valid, not an
+    outlier); slots with fewer than ``min_count`` of them keep ``default``."""
+    err = np.where(ok, error, np.nan)
+    count = ok.sum(0)
+    keep = count >= min_count
+    med = np.full(err.shape[1], float(default))
+    if keep.any():
+        med[keep] = np.nanmedian(err[:, keep], axis=0)
+    return PairOffsets(np.asarray(tx)[keep], np.asarray(rx)[keep], med[keep], default)
+
+
+class PairOffsetTracker:
+    """``inner`` fed every frame with each range less its pair's offset (``inner`` should
+    then run with zero bias of its own)."""
+
+    def __init__(self, inner: Tracker, offsets: PairOffsets) -> None:
+        self.inner, self.offsets = inner, offsets
+        self.name = f"{inner.name}-pairs"
+        self._slots: tuple[bytes, bytes] | None = None
+        self._off = np.zeros(0)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def _slot_offsets(self, frame: MeasurementFrame) -> np.ndarray:
+        r = frame.ranges
+        key = (np.asarray(r.tx).tobytes(), np.asarray(r.rx).tobytes())
+        if key != self._slots:  # slots are fixed within an episode: look them up once
+            self._slots, self._off = key, self.offsets(r.tx, r.rx)
+        return self._off
+
+    def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
+        r = frame.ranges
+        value = np.where(r.valid, r.value - self._slot_offsets(frame), r.value)
+        return self.inner.update(replace(frame, ranges=replace(r, value=value)), truth)

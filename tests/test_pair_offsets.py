@@ -1,0 +1,83 @@
+"""Per-pair range offsets: the calibration table, the tracker wrapper, and deployment-fixed
+biases in the evaluation scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from amber_loc.suite import calibrate, run_suite, scene_case
+from amber_loc.trackers.pair_offsets import PairOffsets, PairOffsetTracker, pair_offsets
+
+
+def test_pair_offsets_are_per_slot_medians_with_the_default_for_sparse_slots():
+    rng = np.random.default_rng(0)
+    true = np.array([0.1, 0.3, -0.2])
+    err = true + rng.normal(0.0, 0.01, (50, 3))
+    ok = np.ones((50, 3), bool)
+    ok[3:, 2] = False  # slot 2: three ranges only
+    err[0, 0] = 40.0  # one wild error barely moves a median
+    table = pair_offsets(np.array([5, 5, 6]), np.array([0, 1, 0]), err, ok, default=0.15)
+    got = table(np.array([5, 5, 6, 7]), np.array([0, 1, 0, 0]))
+    np.testing.assert_allclose(got[:2], true[:2], atol=0.01)
+    assert got[2] == got[3] == 0.15 and len(table) == 2
+
+
+def test_pair_offsets_refuse_bad_tables():
+    with pytest.raises(ValueError, match="shapes"):
+        PairOffsets(np.zeros(2), np.zeros(3), np.zeros(2), 0.0)
+    with pytest.raises(ValueError, match="finite"):
+        PairOffsets(np.zeros(1), np.zeros(1), np.array([np.nan]), 0.0)
+
+
+class _Echo:
+    """Returns nothing useful; keeps the frames it was given."""
+
+    name = "echo"
+
+    def __init__(self):
+        self.frames, self.truths = [], []
+
+    def reset(self):
+        self.frames.clear()
+
+    def update(self, frame, truth=None):
+        self.frames.append(frame)
+        self.truths.append(truth)
+        return None
+
+
+def test_the_wrapper_subtracts_each_valid_ranges_offset_and_passes_truth():
+    case = scene_case("square", frames=3)
+    frame = case.test.frame(0)
+    r = frame.ranges
+    offsets = PairOffsets(r.tx[:1], r.rx[:1], np.array([0.5]), default=0.1)
+    inner = _Echo()
+    tracker = PairOffsetTracker(inner, offsets)
+    assert tracker.name == "echo-pairs"
+    tracker.update(frame, truth="t")
+    got = inner.frames[0].ranges.value
+    want = np.where(r.valid, r.value - np.r_[0.5, np.full(r.value.size - 1, 0.1)], r.value)
+    np.testing.assert_array_equal(got, want)
+    assert inner.truths == ["t"] and frame.ranges.value is r.value  # the frame is not touched
+
+
+def _slot_errors(seq):
+    a = seq.arrays
+    ok = a["range_valid"] & ~a["gt_range_outlier"]
+    return np.nanmedian(np.where(ok, a["range_value"] - a["gt_range_true"], np.nan), 0)
+
+
+@pytest.mark.parametrize("bias_seed", [None, 11])
+def test_bias_seed_gives_both_trajectories_one_deployments_biases(bias_seed):
+    case = scene_case("square", frames=60, bias_seed=bias_seed)
+    corr = np.corrcoef(_slot_errors(case.finetune), _slot_errors(case.test))[0, 1]
+    assert (corr > 0.8) if bias_seed is not None else (corr < 0.6)
+
+
+def test_pgo_with_pair_offsets_beats_the_global_bias_when_the_radios_persist():
+    case = scene_case("square", frames=60, bias_seed=777)
+    assert calibrate(case.finetune).pairs is not None
+    rows = {r["method"]: r["rmse_m"] for r in run_suite([case], ["pgo", "pgo-pairs"],
+                                                        log=lambda s: None)}
+    assert rows["pgo-pairs"] < 0.8 * rows["pgo"]
