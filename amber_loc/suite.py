@@ -140,7 +140,7 @@ def real_cases(spec: str, max_frames: int | None = None,
 
 def _factory(method: str, case: EvalCase, cal: Calibration, anyamber: Any):
     if is_anyamber(method):
-        return anyamber.factory(method, case, cal.bias)
+        return anyamber.factory(method, case, cal.bias, cal.pairs)
     factory = METHODS[method][0]
     return lambda: factory(cal)
 
@@ -167,7 +167,8 @@ def run_suite(cases: Seq[EvalCase], methods: Seq[str], plot_dir: Path | None = N
     unknown = [m for m in methods if m not in METHODS and not is_anyamber(m)]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; allowed: {sorted(METHODS)} and "
-                         "anyamber, anyamber-pre, anyamber-scratch, anyamber:<stages>")
+                         "anyamber, anyamber-pre, anyamber-scratch, anyamber-pairs, "
+                         "anyamber:<stages>")
     if anyamber is None and any(is_anyamber(m) for m in methods):
         anyamber = AnyAmberMethods(log=log)
     rows: list[dict[str, Any]] = []

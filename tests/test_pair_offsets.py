@@ -81,3 +81,30 @@ def test_pgo_with_pair_offsets_beats_the_global_bias_when_the_radios_persist():
     rows = {r["method"]: r["rmse_m"] for r in run_suite([case], ["pgo", "pgo-pairs"],
                                                         log=lambda s: None)}
     assert rows["pgo-pairs"] < 0.8 * rows["pgo"]
+
+
+def test_offset_sequence_shifts_only_valid_ranges():
+    from amber_loc.trackers.pair_offsets import offset_sequence
+    seq = scene_case("square", frames=5).test
+    a = seq.arrays
+    table = PairOffsets(a["range_tx"][:2], a["range_rx"][:2], np.array([0.3, -0.1]), 0.2)
+    out = offset_sequence(seq, table).arrays
+    off = np.r_[0.3, -0.1, np.full(a["range_tx"].size - 2, 0.2)]
+    want = np.where(a["range_valid"], a["range_value"] - off, a["range_value"])
+    np.testing.assert_allclose(out["range_value"], want, rtol=0, atol=1e-6)
+    assert out["range_value"].dtype == a["range_value"].dtype
+    assert not np.shares_memory(out["range_value"], a["range_value"])
+
+
+def test_anyamber_pairs_tunes_and_runs_on_offset_ranges_without_a_global_bias():
+    from amber_loc.suite_anyamber import AnyAmberMethods
+    from amber_loc.train.finetune import FinetuneConfig
+    case = scene_case("square", frames=20, bias_seed=5)
+    cal = calibrate(case.finetune)
+    tiny = FinetuneConfig(range_steps=2, rounds=1, epochs=1, max_problems=8, matcher_steps=0)
+    aa = AnyAmberMethods(config=tiny, log=lambda s: None)
+    tracker = aa.factory("anyamber-pairs", case, cal.bias, cal.pairs)()
+    assert isinstance(tracker, PairOffsetTracker) and tracker.offsets is cal.pairs
+    assert tracker.inner.opt.bias == 0.0
+    rows = run_suite([case], ["anyamber-pairs"], anyamber=aa, log=lambda s: None)
+    assert np.isfinite(rows[0]["rmse_m"])

@@ -14,6 +14,7 @@ biases every episode it adds noise.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from .base import Estimate, Tracker
 
-__all__ = ["PairOffsets", "pair_offsets", "PairOffsetTracker"]
+__all__ = ["PairOffsets", "pair_offsets", "PairOffsetTracker", "offset_sequence"]
 
 
 class PairOffsets:
@@ -93,3 +94,15 @@ class PairOffsetTracker:
         r = frame.ranges
         value = np.where(r.valid, r.value - self._slot_offsets(frame), r.value)
         return self.inner.update(replace(frame, ranges=replace(r, value=value)), truth)
+
+
+def offset_sequence(seq: Any, offsets: PairOffsets) -> Any:
+    """A copy of the :class:`~amber_loc.data.sequence.Sequence` ``seq`` whose valid ranges are
+    less their pair's offset (what :class:`PairOffsetTracker` feeds its inner tracker, for a
+    whole recording: fine-tuning on the ranges the tracker will see)."""
+    from ..data.sequence import Sequence
+    a = seq.arrays
+    off = offsets(a["range_tx"], a["range_rx"])
+    value = np.where(a["range_valid"], a["range_value"] - off[None], a["range_value"])
+    return Sequence(seq.name, {**a, "range_value": value.astype(a["range_value"].dtype)},
+                    dict(seq.meta))
