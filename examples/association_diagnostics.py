@@ -70,10 +70,10 @@ def _tracker(bias: float, truth_frames: int = 0, **opts: Any):
             self.frames += 1
             return super().update(frame, truth)
 
-        def _association(self, frame, v, truth, ranged=None):
+        def _association(self, frame, v, truth, ranged=None, nearest=None):
             if self.frames <= truth_frames and not self._warming(frame, v):
                 return truth.bearing_robot
-            out = super()._association(frame, v, truth, ranged)
+            out = super()._association(frame, v, truth, ranged, nearest)
             ref = int(self.refs[v])
             if out is not None and ref != REF_MAP:
                 lab = np.where(frame.bearings.valid, truth.bearing_robot, -2)
