@@ -113,7 +113,8 @@ def _cmd_finetune(args: argparse.Namespace) -> int:
     from amber_loc.train.finetune import FinetuneConfig, finetune
     seq, name = _finetune_sequences(args)
     model = AnyAmberModel() if args.scratch else AnyAmberModel.from_checkpoint(args.checkpoint)
-    cfg = FinetuneConfig(rounds=args.rounds, epochs=args.epochs, seed=args.seed)
+    cfg = FinetuneConfig(rounds=args.rounds, epochs=args.epochs, seed=args.seed,
+                         pair_offsets=bool(args.pair_offsets))
     info = finetune(model, seq, AnyAmberMethods.options({}, calibrate(seq).bias), cfg)
     model.save(args.out, case=name, scratch=bool(args.scratch))
     print(f"fine-tuned on {name} ({len(seq)} frames) in {info['seconds']:.0f} s -> {args.out}")
@@ -241,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     ft.add_argument("--rounds", type=int, default=2)
     ft.add_argument("--epochs", type=int, default=4)
     ft.add_argument("--seed", type=int, default=0)
+    ft.add_argument("--pair-offsets", action="store_true",
+                    help="fit per-pair range offsets on the trajectory; the checkpoint keeps them "
+                         "(for radios that persist: real recordings, scenes with uwb.bias_seed)")
     ft.set_defaults(func=_cmd_finetune)
     xp = sub.add_parser("experiment", help="paper-figure experiments (JSON out)")
     xsub = xp.add_subparsers(dest="experiment", required=True)

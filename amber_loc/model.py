@@ -78,6 +78,9 @@ class AnyAmberModel(nn.Module):
         self.sensor_table: dict[str, int] | None = None
         self.train_info: dict[str, Any] = {}
         self.matcher: Any = None  # an optional MatchingNetwork, fine-tuned with the rest
+        # per-pair range offsets beyond the global bias, fitted in fine-tuning
+        # (FinetuneConfig.pair_offsets; :class:`~.trackers.pair_offsets.PairOffsets`), or None
+        self.pair_offsets: Any = None
 
     def attach_matcher(self, path: str | os.PathLike | None = None) -> AnyAmberModel:
         """Carry a copy of the bearing matching network (default: the shipped one) so that it
@@ -125,7 +128,9 @@ class AnyAmberModel(nn.Module):
                 "sensor_table": self.sensor_table, "train_info": info,
                 "matcher_config": (None if self.matcher is None
                                    else dataclasses.asdict(self.matcher.config)),
-                "matcher_state": None if self.matcher is None else self.matcher.state_dict()}
+                "matcher_state": None if self.matcher is None else self.matcher.state_dict(),
+                "pair_offsets": (None if self.pair_offsets is None
+                                 else self.pair_offsets.to_dict())}
 
     def save(self, path: str | os.PathLike, **train_info: Any) -> Path:
         """Write the checkpoint atomically (no half-written file survives a crash)."""
@@ -159,6 +164,9 @@ class AnyAmberModel(nn.Module):
             model.matcher.load_state_dict(ckpt["matcher_state"])
             model.matcher.eval()
         model.train_info = dict(ckpt.get("train_info") or {})
+        if ckpt.get("pair_offsets") is not None:  # (absent from older checkpoints: None)
+            from .trackers.pair_offsets import PairOffsets
+            model.pair_offsets = PairOffsets.from_dict(ckpt["pair_offsets"])
         return model
 
     @classmethod

@@ -140,7 +140,7 @@ def real_cases(spec: str, max_frames: int | None = None,
 
 def _factory(method: str, case: EvalCase, cal: Calibration, anyamber: Any):
     if is_anyamber(method):
-        return anyamber.factory(method, case, cal.bias, cal.pairs)
+        return anyamber.factory(method, case, cal.bias)
     factory = METHODS[method][0]
     return lambda: factory(cal)
 

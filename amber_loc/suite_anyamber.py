@@ -6,9 +6,10 @@ what fine-tuning may read, as the baselines' bias calibration does):
 * ``anyamber``: the pretrained checkpoint + one-trajectory fine-tuning (paper's protocol);
 * ``anyamber-pre``: the pretrained checkpoint, no fine-tuning;
 * ``anyamber-scratch``: the same network from random weights, fine-tuned on that trajectory only;
-* ``anyamber-pairs``: ``anyamber`` with per-pair range offsets calibrated on the fine-tuning
-  trajectory (as ``pgo-pairs``, :mod:`~amber_loc.trackers.pair_offsets`): fine-tuned and run
-  on ranges less their pair's offset, no global bias;
+* ``anyamber-pairs``: ``anyamber`` fine-tuned with ``FinetuneConfig(pair_offsets=True)``:
+  per-pair range offsets fitted on the fine-tuning trajectory (as ``pgo-pairs``'s,
+  :mod:`~amber_loc.trackers.pair_offsets`) kept by the model, which then tunes and tracks on
+  ranges less them;
 * ``<variant>:<stages>`` (e.g. ``anyamber:egat``): that variant's model run with only some stages
   (:data:`~amber_loc.trackers.anyamber.ABLATIONS`: ``egat``, ``egat+cpgo+rpgo``,
   ``egat+gru+rpgo``, ``egat+gru+cpgo``, ``full``; paper Table III);
@@ -25,12 +26,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .evaluate import file_stem
 from .model import AnyAmberModel
 from .trackers.anyamber import ABLATIONS, AnyAmberOptions, AnyAmberTracker
-from .trackers.pair_offsets import PairOffsets, PairOffsetTracker, offset_sequence
 from .train.finetune import FinetuneConfig, finetune
 
 __all__ = ["AnyAmberMethods", "is_anyamber"]
@@ -73,15 +71,12 @@ class AnyAmberMethods:
         self._models: dict[tuple[str, str], AnyAmberModel] = {}
         self.info: dict[tuple[str, str], Any] = {}
 
-    def _tuned(self, variant: str, case: Any, bias: float,
-               pairs: PairOffsets | None = None) -> AnyAmberModel:
+    def _tuned(self, variant: str, case: Any, bias: float) -> AnyAmberModel:
         key = (case.name, variant)
         if key in self._models:
             return self._models[key]
-        finetune_seq = case.finetune
-        if variant == "anyamber-pairs":
-            assert pairs is not None, "anyamber-pairs needs the calibration's pair offsets"
-            finetune_seq, bias = offset_sequence(case.finetune, pairs), 0.0
+        config = replace(self.config, pair_offsets=True) if variant == "anyamber-pairs" \
+            else self.config
         if variant == "anyamber" and self.checkpoint:
             model = AnyAmberModel.from_checkpoint(self.checkpoint)
         elif variant == "anyamber-scratch":
@@ -91,9 +86,9 @@ class AnyAmberMethods:
         if self.association not in ("nearest", "truth", "none") and model.matcher is None:
             model.attach_matcher()  # the shipped matching network, tuned with the rest
         if variant != "anyamber-pre" and not (variant == "anyamber" and self.checkpoint):
-            self.log(f"  {case.name}: fine-tuning {variant} on {len(finetune_seq)} frames")
-            self.info[key] = finetune(model, finetune_seq,
-                                      self._options(ABLATIONS["full"], bias), self.config,
+            self.log(f"  {case.name}: fine-tuning {variant} on {len(case.finetune)} frames")
+            self.info[key] = finetune(model, case.finetune,
+                                      self._options(ABLATIONS["full"], bias), config,
                                       log=self.log)
             if self.save_dir is not None:
                 model.save(self.save_dir / f"{file_stem(case.name)}-{variant}.pt",
@@ -108,18 +103,9 @@ class AnyAmberMethods:
         flags: dict[str, Any] = dict(stages)
         return replace(base, pgo=replace(base.pgo, bias=bias), **flags)
 
-    def factory(self, name: str, case: Any, bias: float, pairs: PairOffsets | None = None
-                ) -> Callable[[], Any]:
-        """A tracker factory for method ``name`` on ``case``; ``pairs``: the calibration's
-        per-pair offsets (``anyamber-pairs`` only; a table with none falls back to ``bias``)."""
+    def factory(self, name: str, case: Any, bias: float) -> Callable[[], AnyAmberTracker]:
         variant, stages = _parse(name)
-        if variant == "anyamber-pairs" and pairs is None:
-            pairs = PairOffsets(np.zeros(0), np.zeros(0), np.zeros(0), bias)
-        model = self._tuned(variant, case, bias, pairs)
-        if variant == "anyamber-pairs":
-            opts0, table = self._options(stages, 0.0), pairs
-            assert table is not None
-            return lambda: PairOffsetTracker(AnyAmberTracker(model, opts0), table)
+        model = self._tuned(variant, case, bias)
         opts = self._options(stages, bias)
         return lambda: AnyAmberTracker(model, opts)
 

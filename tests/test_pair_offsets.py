@@ -96,15 +96,40 @@ def test_offset_sequence_shifts_only_valid_ranges():
     assert not np.shares_memory(out["range_value"], a["range_value"])
 
 
-def test_anyamber_pairs_tunes_and_runs_on_offset_ranges_without_a_global_bias():
+def test_offsets_residual_and_round_trip():
+    table = PairOffsets(np.array([3, 4]), np.array([0, 1]), np.array([0.3, 0.1]), 0.2)
+    res = table.residual(0.2)
+    np.testing.assert_allclose(res(np.array([3, 4, 9]), np.array([0, 1, 0])), [0.1, -0.1, 0.0],
+                               atol=1e-12)
+    back = PairOffsets.from_dict(table.to_dict())
+    assert back.table == table.table and back.default == table.default
+    with pytest.raises(ValueError, match="from_dict"):
+        PairOffsets.from_dict({"tx": [1]})
+
+
+def test_finetuned_pair_offsets_are_kept_saved_and_applied_by_the_tracker(tmp_path):
+    from amber_loc.model import AnyAmberModel
     from amber_loc.suite_anyamber import AnyAmberMethods
+    from amber_loc.trackers.anyamber import AnyAmberTracker
     from amber_loc.train.finetune import FinetuneConfig
     case = scene_case("square", frames=20, bias_seed=5)
     cal = calibrate(case.finetune)
     tiny = FinetuneConfig(range_steps=2, rounds=1, epochs=1, max_problems=8, matcher_steps=0)
     aa = AnyAmberMethods(config=tiny, log=lambda s: None)
-    tracker = aa.factory("anyamber-pairs", case, cal.bias, cal.pairs)()
-    assert isinstance(tracker, PairOffsetTracker) and tracker.offsets is cal.pairs
-    assert tracker.inner.opt.bias == 0.0
+    tracker = aa.factory("anyamber-pairs", case, cal.bias)()
+    model = tracker.model
+    assert model.pair_offsets is not None and tracker.opt.bias == cal.bias
+    frame = case.test.frame(0)
+    r = frame.ranges
+    # global bias (the options) + the model's residual = pgo-pairs' per-pair offsets
+    total = model.pair_offsets(r.tx, r.rx) + cal.bias
+    np.testing.assert_allclose(total, cal.pairs(r.tx, r.rx), atol=1e-9)
+    seen = tracker._measured(frame).ranges.value
+    np.testing.assert_allclose(seen, np.where(r.valid, r.value - model.pair_offsets(r.tx, r.rx),
+                                              r.value))
+    assert AnyAmberTracker(AnyAmberModel())._measured(frame) is frame  # none: as it is
+    path = model.save(tmp_path / "m.pt")
+    again = AnyAmberModel.from_checkpoint(path)
+    assert again.pair_offsets.table == model.pair_offsets.table
     rows = run_suite([case], ["anyamber-pairs"], anyamber=aa, log=lambda s: None)
     assert np.isfinite(rows[0]["rmse_m"])

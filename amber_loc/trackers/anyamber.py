@@ -388,6 +388,14 @@ class AnyAmberTracker(PGOTracker):
         return float(losses[-1]) if losses else float("nan")
 
     # -- the frame ------------------------------------------------------------------------------
+    def _measured(self, frame: MeasurementFrame) -> MeasurementFrame:
+        """``frame`` less the model's per-pair range offsets, where fine-tuning fitted them
+        (``FinetuneConfig.pair_offsets``; on top of ``pgo.bias``)."""
+        if self.model.pair_offsets is None:
+            return frame
+        from .pair_offsets import apply_offsets
+        return apply_offsets(frame, self.model.pair_offsets)
+
     @staticmethod
     def _advance(members: list) -> list[Estimate]:
         """Steps 1-6 for ``(tracker, frame, truth)`` members in one batch of views

@@ -57,6 +57,7 @@ def update_many(trackers: Sequence[PGOTracker], frames: Sequence[MeasurementFram
     if not trackers:
         return []
     _check_compatible(trackers)
+    frames = [t._measured(f) for t, f in zip(trackers, frames)]
     members: list[Member] = []
     spans = []
     for t, f, g in zip(trackers, frames, truths):

@@ -22,7 +22,8 @@ from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from .base import Estimate, Tracker
 
-__all__ = ["PairOffsets", "pair_offsets", "PairOffsetTracker", "offset_sequence"]
+__all__ = ["PairOffsets", "pair_offsets", "PairOffsetTracker", "offset_sequence",
+           "apply_offsets"]
 
 
 class PairOffsets:
@@ -43,17 +44,54 @@ class PairOffsets:
             raise ValueError("PairOffsets: offsets and default must be finite")
         self.default = float(default)
         self.table = {(int(a), int(b)): float(o) for a, b, o in zip(tx, rx, offsets)}
+        self._last: tuple[tuple[bytes, bytes], np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.table)
 
     def __call__(self, tx: np.ndarray, rx: np.ndarray) -> np.ndarray:
-        """(M,) offset of each slot (tx, rx)."""
-        return np.array([self.table.get((int(a), int(b)), self.default)
-                         for a, b in zip(tx, rx)], dtype=float)
+        """(M,) offset of each slot (tx, rx) (a copy; the last slots' lookup is cached: they
+        stay fixed within an episode)."""
+        key = (np.asarray(tx).tobytes(), np.asarray(rx).tobytes())
+        if self._last is None or self._last[0] != key:
+            off = np.array([self.table.get((int(a), int(b)), self.default)
+                            for a, b in zip(tx, rx)], dtype=float)
+            self._last = (key, off)
+        return self._last[1].copy()
 
     def __repr__(self) -> str:
         return f"PairOffsets({len(self)} pairs, default={self.default:.3f})"
+
+    def residual(self, bias: float) -> PairOffsets:
+        """The same table less ``bias`` everywhere (the default too): what remains for a
+        tracker that already subtracts one global bias."""
+        keys = list(self.table)
+        return PairOffsets(np.array([k[0] for k in keys], np.int64),
+                           np.array([k[1] for k in keys], np.int64),
+                           np.array([self.table[k] - bias for k in keys]), self.default - bias)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON- and checkpoint-able form (:meth:`from_dict` reads it back)."""
+        keys = list(self.table)
+        return {"tx": [k[0] for k in keys], "rx": [k[1] for k in keys],
+                "offsets": [self.table[k] for k in keys], "default": self.default}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PairOffsets:
+        try:
+            return cls(np.asarray(d["tx"], np.int64).reshape(-1),
+                       np.asarray(d["rx"], np.int64).reshape(-1),
+                       np.asarray(d["offsets"], float).reshape(-1), float(d["default"]))
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"PairOffsets.from_dict: needs tx, rx, offsets, default ({err})"
+                             ) from None
+
+
+def apply_offsets(frame: MeasurementFrame, offsets: PairOffsets) -> MeasurementFrame:
+    """``frame`` with every valid range less its pair's offset (the frame is not changed)."""
+    r = frame.ranges
+    value = np.where(r.valid, r.value - offsets(r.tx, r.rx), r.value)
+    return replace(frame, ranges=replace(r, value=value))
 
 
 def pair_offsets(tx: np.ndarray, rx: np.ndarray, error: np.ndarray, ok: np.ndarray,
@@ -77,23 +115,12 @@ class PairOffsetTracker:
     def __init__(self, inner: Tracker, offsets: PairOffsets) -> None:
         self.inner, self.offsets = inner, offsets
         self.name = f"{inner.name}-pairs"
-        self._slots: tuple[bytes, bytes] | None = None
-        self._off = np.zeros(0)
 
     def reset(self) -> None:
         self.inner.reset()
 
-    def _slot_offsets(self, frame: MeasurementFrame) -> np.ndarray:
-        r = frame.ranges
-        key = (np.asarray(r.tx).tobytes(), np.asarray(r.rx).tobytes())
-        if key != self._slots:  # slots are fixed within an episode: look them up once
-            self._slots, self._off = key, self.offsets(r.tx, r.rx)
-        return self._off
-
     def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
-        r = frame.ranges
-        value = np.where(r.valid, r.value - self._slot_offsets(frame), r.value)
-        return self.inner.update(replace(frame, ranges=replace(r, value=value)), truth)
+        return self.inner.update(apply_offsets(frame, self.offsets), truth)
 
 
 def offset_sequence(seq: Any, offsets: PairOffsets) -> Any:

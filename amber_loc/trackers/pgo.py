@@ -407,6 +407,11 @@ class PGOTracker:
             return np.array([REF_MAP])
         return np.arange(n) if self.opt.decentralized else np.array([0])
 
+    def _measured(self, frame: MeasurementFrame) -> MeasurementFrame:
+        """The frame as this tracker reads it (AnyAmber: less a fine-tuned model's per-pair
+        range offsets); the PGO tracker reads it as it is."""
+        return frame
+
     def update(self, frame: MeasurementFrame, truth: GroundTruth | None = None) -> Estimate:
         """The estimate of ``frame``: this tracker and its running start hypotheses advanced
         as one batch (:func:`~.batch.update_many`)."""

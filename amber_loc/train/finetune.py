@@ -29,13 +29,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from amber_env.checked import Checked, num
+from amber_env.checked import Checked, flag, num
 
 from ..data.sequence import Sequence
 from ..model import AnyAmberModel, sensor_table
 from ..pgo import LMOptions, PosePrior, solve_pgo
 from ..problem import REF_MAP, Problem, batch_problems, to_reference
 from ..trackers.anyamber import AnyAmberOptions, AnyAmberTracker, egat_forward
+from ..trackers.pair_offsets import PairOffsets, offset_sequence, pair_offsets
 from ..trackers.pgo import batch_factors, single_thread
 from .optim import clipped_step
 
@@ -62,6 +63,11 @@ class FinetuneConfig(Checked):
         matcher_steps: match-loss steps of the model's matching network (when it carries one,
             :meth:`~amber_loc.model.AnyAmberModel.attach_matcher`).
         seed: seeds the minibatch order and the subset.
+        pair_offsets: fit per-pair range offsets (median measured - true per (tx, rx) pair,
+            beyond the options' global bias) on the trajectory first; the model keeps them
+            (``AnyAmberModel.pair_offsets``, saved in its checkpoint) and its tracker subtracts
+            them from every frame. For deployments whose radios persist (real recordings,
+            scenes with ``UWBConfig.bias_seed``); off by default.
     """
 
     range_steps: int = num(200, 0, integer=True)
@@ -78,6 +84,21 @@ class FinetuneConfig(Checked):
     max_prior_error: float = num(1.5, 0.0, lo_open=True, finite=True)
     matcher_steps: int = num(100, 0, integer=True)
     seed: int = num(0, 0, integer=True)
+    pair_offsets: bool = flag(False)
+
+
+def _fit_pair_offsets(seqs: list[Sequence], bias: float) -> PairOffsets:
+    """Per-pair offsets of ``seqs`` (one deployment: the same range slots) beyond ``bias``."""
+    first = seqs[0].arrays
+    for s in seqs[1:]:
+        if not (np.array_equal(s.arrays["range_tx"], first["range_tx"])
+                and np.array_equal(s.arrays["range_rx"], first["range_rx"])):
+            raise ValueError(f"pair_offsets: trajectories {seqs[0].name!r} and {s.name!r} have "
+                             "different range slots; fit the offsets on one deployment")
+    err = np.concatenate([s.arrays["range_value"] - s.arrays["gt_range_true"] for s in seqs])
+    ok = np.concatenate([s.arrays["range_valid"] & ~s.arrays["gt_range_outlier"] for s in seqs])
+    table = pair_offsets(first["range_tx"], first["range_rx"], err, ok, bias)
+    return table.residual(bias)
 
 
 def _truth_poses(seq: Sequence, t: int) -> np.ndarray:
@@ -279,9 +300,15 @@ def finetune(model: AnyAmberModel, seq: Sequence | list[Sequence],
     summary: dict[str, object] = {"trajectories": [s.name for s in seqs],
                                   "frames": sum(len(s) for s in seqs)}
     with single_thread():
+        if cfg.pair_offsets:
+            model.pair_offsets = _fit_pair_offsets(seqs, opts.pgo.bias)
+            summary["pair_offsets"] = len(model.pair_offsets)
+            log(f"  pair offsets: {model.pair_offsets!r}")
+        range_seqs = seqs if model.pair_offsets is None else \
+            [offset_sequence(s, model.pair_offsets) for s in seqs]  # as the tracker reads them
         if opts.gru and cfg.range_steps:
             summary["range"] = [_tune_range_filter(model, s, cfg, len(seqs), log)
-                                for s in seqs]
+                                for s in range_seqs]
         if model.matcher is not None and cfg.matcher_steps:
             from ..matching.train import finetune_matcher
             summary["matcher"] = finetune_matcher(model.matcher, seqs, cfg.matcher_steps,
