@@ -289,3 +289,25 @@ def test_a_lone_robot_whose_camera_sees_only_clutter_is_tracked(kind):
     assert detections > 0  # the case under test: clutter came
     err = np.linalg.norm(est.poses[0, 0, :2] - u.ground_truth().position[0, :2])
     assert err < 0.5
+
+
+# pretraining-corpus scenes that cover the generator's corners: 2 robots; 15 robots; one
+# robot, one tag, 36 anchors and a camera (the lone-robot crash); aerial, 5 tags; 16 robots
+CORPUS_SCENES = (0, 1, 35, 31, 9)
+
+
+@pytest.mark.parametrize("index", CORPUS_SCENES)
+def test_every_tracker_runs_finite_on_generated_scenes(index):
+    """EKF, PGO and AnyAmber over the first frames of generated corpus scenes (the sweep of
+    session 34 found a crash this way): no exception, no non-finite pose or covariance."""
+    from amber_loc.data.corpus import corpus_scene, load_corpus_config
+    from amber_loc.data.generator import trajectory_seed
+    from amber_loc.data.scenes import rollout
+    from amber_loc.wrappers import get_tracker
+    cfg = load_corpus_config("configs/data/pretrain.yaml")
+    seq = rollout(corpus_scene(cfg, index), trajectory_seed(cfg.seed, index, 0), 12).sequence
+    for kind in ("ekf", "pgo", "anyamber"):
+        tracker = get_tracker(kind)
+        for t in range(len(seq)):
+            est = tracker.update(seq.frame(t))
+            assert np.isfinite(est.poses).all() and np.isfinite(est.cov).all(), (kind, t)
