@@ -198,3 +198,29 @@ def test_cli_choices_match_the_tracker_options():
     opts = {a.dest: a for p in (sub["eval"], curve) for a in p._actions}
     assert set(opts["range_mode"].choices) == allowed["range_mode"]
     assert set(opts["rpgo_prior"].choices) == allowed["rpgo_prior"]
+
+
+def test_eval_bias_seed_and_pair_offsets_from_the_command_line(tmp_path):
+    """``amber eval --bias-seed`` with ``pgo-pairs``: both rows land in the JSON, and the
+    per-pair offsets beat the global bias when both trajectories share the radios."""
+    out = tmp_path / "e.json"
+    assert cli_main(["eval", "--scenarios", "square", "--methods", "pgo,pgo-pairs",
+                     "--max-frames", "60", "--bias-seed", "777", "--json", str(out)]) == 0
+    rows = {r["method"]: r["rmse_m"] for r in json.loads(out.read_text())["results"]}
+    assert set(rows) == {"pgo", "pgo-pairs"} and rows["pgo-pairs"] < rows["pgo"]
+
+
+def test_finetune_pair_offsets_flag_reaches_the_config(tmp_path, monkeypatch):
+    """``amber finetune --pair-offsets`` sets ``FinetuneConfig.pair_offsets`` (the fitting
+    itself is tested in tests/test_pair_offsets.py); without it, off."""
+    import amber_loc.train.finetune as ft
+    seen = []
+
+    def spy(model, seq, options=None, config=None, **kw):
+        seen.append(config.pair_offsets)
+        return {"seconds": 0.0}
+    monkeypatch.setattr(ft, "finetune", spy)
+    for flag in (["--pair-offsets"], []):
+        assert cli_main(["finetune", "--scene", "square", "--out", str(tmp_path / "m.pt"),
+                         *flag]) == 0
+    assert seen == [True, False]
