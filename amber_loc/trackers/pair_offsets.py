@@ -5,10 +5,13 @@ in the simulator; +0.17 to +0.49 m in the real recordings). One global bias, the
 standard calibration, removes their mean; :func:`pair_offsets` estimates each pair's own from a
 trajectory with ground truth (median of measured minus true over valid, non-outlier ranges),
 and :class:`PairOffsetTracker` subtracts them from every frame's ranges before its inner
-tracker sees them. Pairs the table lacks fall back to the global bias. Only useful where the
-offsets persist from the calibration trajectory to the tracked one (the same radios: real
-recordings, or simulated scenes with ``UWBConfig.bias_seed``); where the simulator draws new
-biases every episode it adds noise.
+tracker sees them (``pgo-pairs`` of the evaluation suite). Pairs the table lacks fall back to
+the global bias. An AnyAmber model fine-tuned with ``FinetuneConfig.pair_offsets`` keeps such a
+table (less the global bias, :meth:`PairOffsets.residual`) and its tracker applies it to every
+frame (:func:`apply_offsets`). Useful where the offsets persist from the calibration trajectory
+to the tracked one (the same radios: real recordings, or simulated scenes with
+``UWBConfig.bias_seed``); where the simulator draws new biases every episode it helps some
+scenes and hurts others (README, Targets, "Session 34").
 """
 
 from __future__ import annotations
