@@ -45,7 +45,7 @@ from .evaluate import (
 )
 from .suite_anyamber import AnyAmberMethods, is_anyamber
 from .trackers import EKFOptions, EKFTracker, OracleTracker, PGOOptions, PGOTracker, Tracker
-from .trackers.pair_offsets import PairOffsets, PairOffsetTracker, pair_offsets
+from .trackers.pair_offsets import PairOffsets, PairOffsetTracker, pair_offsets, range_errors
 
 __all__ = ["Calibration", "calibrate", "METHODS", "EvalCase", "scene_case", "real_cases",
            "run_suite", "write_json"]
@@ -63,13 +63,11 @@ class Calibration:
 def calibrate(seq: Sequence) -> Calibration:
     """Median of (measured - true) over valid, non-outlier ranges of ``seq``, overall and per
     range slot."""
-    a = seq.arrays
-    ok = a["range_valid"] & ~a["gt_range_outlier"]
+    tx, rx, err, ok = range_errors([seq])
     if not ok.any():
         return Calibration(0.0)
-    err = a["range_value"] - a["gt_range_true"]
     bias = float(np.median(err[ok]))
-    return Calibration(bias, pair_offsets(a["range_tx"], a["range_rx"], err, ok, bias))
+    return Calibration(bias, pair_offsets(tx, rx, err, ok, bias))
 
 
 def _pgo_pairs(c: Calibration) -> Tracker:

@@ -25,8 +25,8 @@ from amber_env.measurements import GroundTruth, MeasurementFrame
 
 from .base import Estimate, Tracker
 
-__all__ = ["PairOffsets", "pair_offsets", "PairOffsetTracker", "offset_sequence",
-           "apply_offsets"]
+__all__ = ["PairOffsets", "pair_offsets", "range_errors", "PairOffsetTracker",
+           "offset_sequence", "apply_offsets"]
 
 
 class PairOffsets:
@@ -90,11 +90,31 @@ class PairOffsets:
                              ) from None
 
 
+def _less(value: np.ndarray, valid: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """``value`` less ``off`` (broadcast over slots) where ``valid``, as it is elsewhere."""
+    return np.where(valid, value - off, value)
+
+
 def apply_offsets(frame: MeasurementFrame, offsets: PairOffsets) -> MeasurementFrame:
     """``frame`` with every valid range less its pair's offset (the frame is not changed)."""
     r = frame.ranges
-    value = np.where(r.valid, r.value - offsets(r.tx, r.rx), r.value)
-    return replace(frame, ranges=replace(r, value=value))
+    return replace(frame, ranges=replace(r, value=_less(r.value, r.valid,
+                                                        offsets(r.tx, r.rx))))
+
+
+def range_errors(seqs: list[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The range slots (tx, rx) (M,) of recordings of one deployment, their errors measured
+    minus true (T, M) and which to use (T, M: valid, not an outlier), frames of all ``seqs``
+    stacked; ValueError when their slots differ."""
+    first = seqs[0].arrays
+    for s in seqs[1:]:
+        if not (np.array_equal(s.arrays["range_tx"], first["range_tx"])
+                and np.array_equal(s.arrays["range_rx"], first["range_rx"])):
+            raise ValueError(f"pair offsets: trajectories {seqs[0].name!r} and {s.name!r} have "
+                             "different range slots; fit the offsets on one deployment")
+    err = np.concatenate([s.arrays["range_value"] - s.arrays["gt_range_true"] for s in seqs])
+    ok = np.concatenate([s.arrays["range_valid"] & ~s.arrays["gt_range_outlier"] for s in seqs])
+    return first["range_tx"], first["range_rx"], err, ok
 
 
 def pair_offsets(tx: np.ndarray, rx: np.ndarray, error: np.ndarray, ok: np.ndarray,
@@ -132,7 +152,6 @@ def offset_sequence(seq: Any, offsets: PairOffsets) -> Any:
     whole recording: fine-tuning on the ranges the tracker will see)."""
     from ..data.sequence import Sequence
     a = seq.arrays
-    off = offsets(a["range_tx"], a["range_rx"])
-    value = np.where(a["range_valid"], a["range_value"] - off[None], a["range_value"])
+    value = _less(a["range_value"], a["range_valid"], offsets(a["range_tx"], a["range_rx"]))
     return Sequence(seq.name, {**a, "range_value": value.astype(a["range_value"].dtype)},
                     dict(seq.meta))

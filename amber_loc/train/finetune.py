@@ -36,7 +36,7 @@ from ..model import AnyAmberModel, sensor_table
 from ..pgo import LMOptions, PosePrior, solve_pgo
 from ..problem import REF_MAP, Problem, batch_problems, to_reference
 from ..trackers.anyamber import AnyAmberOptions, AnyAmberTracker, egat_forward
-from ..trackers.pair_offsets import PairOffsets, offset_sequence, pair_offsets
+from ..trackers.pair_offsets import PairOffsets, offset_sequence, pair_offsets, range_errors
 from ..trackers.pgo import batch_factors, single_thread
 from .optim import clipped_step
 
@@ -89,16 +89,7 @@ class FinetuneConfig(Checked):
 
 def _fit_pair_offsets(seqs: list[Sequence], bias: float) -> PairOffsets:
     """Per-pair offsets of ``seqs`` (one deployment: the same range slots) beyond ``bias``."""
-    first = seqs[0].arrays
-    for s in seqs[1:]:
-        if not (np.array_equal(s.arrays["range_tx"], first["range_tx"])
-                and np.array_equal(s.arrays["range_rx"], first["range_rx"])):
-            raise ValueError(f"pair_offsets: trajectories {seqs[0].name!r} and {s.name!r} have "
-                             "different range slots; fit the offsets on one deployment")
-    err = np.concatenate([s.arrays["range_value"] - s.arrays["gt_range_true"] for s in seqs])
-    ok = np.concatenate([s.arrays["range_valid"] & ~s.arrays["gt_range_outlier"] for s in seqs])
-    table = pair_offsets(first["range_tx"], first["range_rx"], err, ok, bias)
-    return table.residual(bias)
+    return pair_offsets(*range_errors(seqs), bias).residual(bias)
 
 
 def _truth_poses(seq: Sequence, t: int) -> np.ndarray:
