@@ -138,14 +138,14 @@ class StartHypotheses:
     def _scores(self, frame: MeasurementFrame) -> np.ndarray:
         """(H, V) running cost + ``start_weight`` x running unexplained detections (inf:
         a dead view)."""
-        from .pgo import CONSENSUS_COS, associate_nearest
+        from .pgo import CONSENSUS_COS, associate_nearest_views
         members = [self.owner, *self.siblings]
         valid = frame.bearings.valid
         missed = np.zeros((len(members), members[0].refs.size))
-        for h, m in enumerate(members):
-            for v, ref in enumerate(m.refs):
-                a = associate_nearest(frame, m.poses[v], CONSENSUS_COS, observer=int(ref))
-                missed[h, v] = valid[int(ref)].sum() - (a >= 0).sum()
+        for h, m in enumerate(members):  # each view's own reference's detections
+            refs = m.refs.astype(np.int64)
+            matched = associate_nearest_views(frame, m.poses, CONSENSUS_COS) >= 0  # (V, N, K)
+            missed[h] = valid[refs].sum(1) - matched[np.arange(refs.size), refs].sum(1)
         if self._missed.shape != missed.shape:
             self._missed = np.zeros_like(missed)
         self._missed += SCORE_EMA * (missed - self._missed)

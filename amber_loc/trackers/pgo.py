@@ -762,7 +762,7 @@ class PGOTracker:
         problems = []
         ranged = self._ranged_labels(frame) if ranged is ... else ranged
         nearest = None  # every view's nearest-neighbour labels in one call
-        if self.opt.association == "nearest" and self.refs.size > 1:
+        if self.opt.association == "nearest":
             nearest = associate_nearest_views(frame, self.poses, self.opt.cos_threshold)
         for v, ref in enumerate(self.refs):
             val = values[v] if isinstance(values, list) else values
