@@ -103,12 +103,13 @@ class TrackFilter(Checked):
 
 
 def inflate_by_residuals(frame, est: np.ndarray, ecov: np.ndarray, assoc: np.ndarray,
-                         refine: JointRefine) -> np.ndarray:
+                         refine: JointRefine, edges: tuple | None = None) -> np.ndarray:
     """Each robot's corrected covariance times its variance factor: the mean squared
     azimuth residual (in camera sigmas, at the corrected poses) of the matches it takes part
     in, at least 1. A wrong match leaves residuals of many sigmas, so the robots it touches
-    carry little into the next frame."""
-    obs, tgt, meas = _edges(frame, np.asarray(assoc), est)
+    carry little into the next frame. ``edges``: ``joint._edges(frame, assoc, est)`` where the
+    caller has them."""
+    obs, tgt, meas = _edges(frame, np.asarray(assoc), est) if edges is None else edges
     if obs.size == 0:
         return ecov
     e, _ = _linearize(est[:, [0, 1, 3]], obs, tgt, meas)
@@ -123,13 +124,14 @@ def inflate_by_residuals(frame, est: np.ndarray, ecov: np.ndarray, assoc: np.nda
 
 
 def hold_unobserved(frame, assoc: np.ndarray, est: np.ndarray, ecov: np.ndarray,
-                    moved: np.ndarray | None, mcov: np.ndarray | None
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    moved: np.ndarray | None, mcov: np.ndarray | None,
+                    edges: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``est``/``ecov`` with each robot that no usable matched detection of ``assoc`` touches
     (as observer or target) replaced by its carried estimate ``moved``/``mcov`` (NaN where
     nothing was carried, or ``moved`` is None): what such a robot carries forward is what
-    bearings told of it before, not this frame's prior."""
-    obs, tgt, _ = _edges(frame, np.asarray(assoc), est)
+    bearings told of it before, not this frame's prior. ``edges`` as for
+    :func:`inflate_by_residuals`."""
+    obs, tgt, _ = _edges(frame, np.asarray(assoc), est) if edges is None else edges
     seen = np.zeros(est.shape[0], bool)
     seen[obs], seen[tgt] = True, True
     if seen.all():
@@ -222,8 +224,8 @@ class TrackMatcher(WrappedMatcher):
     def associate(self, frame, poses, cov=None, truth=None) -> np.ndarray:
         poses = np.asarray(poses, float)
         pcov = prior_covariance(cov, poses.shape[0], self.refine)
-        fused, fcov, carried, moved = self._prior(frame, poses, pcov)
-        self._since_start = self._since_start + 1 if carried else 0
+        fused, fcov, moved = self._prior(frame, poses, pcov)
+        self._since_start = self._since_start + 1 if moved is not None else 0
         self.last_prior = (fused, fcov)
         out = self._base(frame, fused, fcov, truth)
         est, ecov = joint_correction(frame, fused, fcov, out, self.refine)
@@ -231,10 +233,12 @@ class TrackMatcher(WrappedMatcher):
             self.base.forget_last()
             out = self._base(frame, est, ecov, truth)
             est, ecov = joint_correction(frame, fused, fcov, out, self.refine)
+        edges = _edges(frame, out, est)  # the corrected poses' usable matches, used twice
         if self.filt.inflate:
-            ecov = inflate_by_residuals(frame, est, ecov, out, self.refine)
+            ecov = inflate_by_residuals(frame, est, ecov, out, self.refine, edges)
         if self.filt.hold_unobserved:
-            est, ecov = hold_unobserved(frame, out, est, ecov, *(moved or (None, None)))
+            m_est, m_cov = moved if moved is not None else (None, None)
+            est, ecov = hold_unobserved(frame, out, est, ecov, m_est, m_cov, edges)
         self._carried = (float(frame.time), est, ecov)
         self.last_scores = self.base.last_scores
         return out
@@ -248,18 +252,18 @@ class TrackMatcher(WrappedMatcher):
         return out
 
     def _prior(self, frame: MeasurementFrame, poses: np.ndarray, pcov: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, bool, tuple[np.ndarray, np.ndarray] | None]:
-        """Steps 1-3 of the module docstring: the fused prior, its covariance, whether
-        anything was carried (else the prior itself) and the carried poses and covariances
-        as aligned (N, 4), (N, 4, 4) (None when nothing was carried)."""
+               ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+        """Steps 1-3 of the module docstring: the fused prior (the prior itself when nothing
+        was carried), its covariance, and the carried poses and covariances as aligned (N, 4),
+        (N, 4, 4) (None when nothing was carried)."""
         n = poses.shape[0]
         self.last_fused = np.zeros(n, bool)
         if self._carried is None:
-            return poses, pcov, False, None
+            return poses, pcov, None
         t0, est, ecov = self._carried
         dt = float(frame.time) - t0
         if est.shape[0] != n or not 0.0 < dt <= self.filt.max_gap:
-            return poses, pcov, False, None
+            return poses, pcov, None
         f = self.filt
         moved, mcov = propagate(est, ecov, frame, dt, REF_MAP, f.vel_sigma, f.yaw_rate_sigma,
                                 f.walk_sigma, f.walk_yaw_sigma)
@@ -270,4 +274,4 @@ class TrackMatcher(WrappedMatcher):
         moved = rigid_align(np.where(good[:, None], moved, 0.0), poses, w_pos, w_yaw)
         moved[~good] = np.nan
         fused, fcov, self.last_fused = fuse_priors(poses, pcov, moved, mcov, f.gate)
-        return fused, fcov, True, (moved, mcov)
+        return fused, fcov, (moved, mcov)
