@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from amber_loc.suite import calibrate, run_suite, scene_case
-from amber_loc.trackers.pair_offsets import PairOffsets, PairOffsetTracker, pair_offsets
+from amber_loc.trackers.pair_offsets import (
+    PairOffsets,
+    PairOffsetTracker,
+    pair_offsets,
+    range_errors,
+)
 
 
 def test_pair_offsets_are_per_slot_medians_with_the_default_for_sparse_slots():
@@ -63,9 +68,8 @@ def test_the_wrapper_subtracts_each_valid_ranges_offset_and_passes_truth():
 
 
 def _slot_errors(seq):
-    a = seq.arrays
-    ok = a["range_valid"] & ~a["gt_range_outlier"]
-    return np.nanmedian(np.where(ok, a["range_value"] - a["gt_range_true"], np.nan), 0)
+    _, _, err, ok = range_errors([seq])
+    return np.nanmedian(np.where(ok, err, np.nan), 0)
 
 
 @pytest.mark.parametrize("bias_seed", [None, 11])
